@@ -1,0 +1,291 @@
+"""The study definition: a typed, validated view of a ``workflows/*.toml`` file.
+
+Every section of the TOML maps to a frozen dataclass below; every field declares its type and
+allowed range in its metadata. ``load_workflow`` rejects unknown keys, wrong types and
+out-of-range values at load time with a message naming the file, the key and what is allowed,
+so a bad study never starts. Command-line overrides (``--set section.key=value``) are applied to
+the raw TOML before validation, so they obey the same rules.
+
+Defaults follow ``METHOD.md``; where it is silent, the field's comment says why the value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+MPH_MPS = 0.44704
+
+
+class ConfigError(ValueError):
+    """A workflow file (or override) is invalid; the message names file, key and rule."""
+
+
+def _f(default: Any, lo: float | None = None, hi: float | None = None, choices: tuple = (),
+       doc: str = "") -> Any:
+    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
+    if isinstance(default, list):
+        return field(default_factory=lambda d=default: list(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    name: str = _f("study")
+    out: str = _f("runs/study", doc="output folder, relative to the current directory")
+    flows_vph: list[float] = _f([2000.0], lo=1.0, hi=4000.0, doc="input flow per lane")
+    penetrations: list[float] = _f([0.0], lo=0.0, hi=1.0, doc="CAV share of vehicles, 0..1")
+    seeds: list[int] = _f([1], lo=0, hi=2**31 - 1)
+    duration_s: float = _f(3600.0, lo=10.0, hi=6 * 3600.0,
+                           doc="measured time after warm-up (METHOD 5)")
+    cav_controllers: list[str] = _f(["mpc"], choices=("mpc", "acc", "cacc"),
+                                    doc="CAV controllers to run; mpc is the study's")
+    workers: int = _f(0, lo=0, hi=256, doc="parallel scenario processes; 0 = one per core")
+
+
+@dataclass(frozen=True)
+class RoadConfig:
+    length_m: float = _f(3650.0, lo=1200.0, hi=50_000.0)
+    speed_limit_mps: float = _f(55 * MPH_MPS, lo=5.0, hi=45.0)
+    step_s: float = _f(0.1, lo=0.01, hi=1.0)
+    boundary_m: float = _f(500.0, lo=0.0, hi=5000.0,
+                           doc="dropped at each end from every measure (METHOD 5)")
+    cell_length_m: float = _f(50.0, lo=5.0, hi=1000.0, doc="space cell for density plots")
+    cell_time_s: float = _f(10.0, lo=1.0, hi=600.0, doc="time cell for density plots")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """One acceleration capability for every vehicle (a compact SUV, METHOD 2 and 3.4)."""
+
+    length_m: float = _f(4.6, lo=2.0, hi=20.0, doc="Ford Escape overall length is 4.59 m")
+    accel_m1: float = _f(0.285, lo=-5.0, hi=5.0, doc="u <= b1 + m1 v (METHOD 3.4)")
+    accel_b1: float = _f(2.00, lo=0.0, hi=10.0)
+    accel_m2: float = _f(-0.121, lo=-5.0, hi=5.0, doc="u <= b2 + m2 v (METHOD 3.4)")
+    accel_b2: float = _f(4.83, lo=0.0, hi=10.0)
+    decel_mps2: float = _f(6.0, lo=1.0, hi=12.0, doc="SUMO comfortable-to-hard braking")
+    emergency_decel_mps2: float = _f(9.0, lo=1.0, hi=12.0)
+
+
+@dataclass(frozen=True)
+class HumanConfig:
+    """Wiedemann 99 drivers (METHOD 4). VISSIM defaults except CC1 (drawn per driver).
+
+    CC1 is the desired time headway; it is drawn per driver from a shifted lognormal fitted to
+    car-following headways on US freeways (docs/calibration.md gives the sources). VISSIM's
+    defaults: CC0 1.50 m, CC2 4.00 m, CC3 -8 s, CC4 -0.35, CC5 0.35, CC6 11.44, CC7 0.25 m/s^2,
+    CC8 3.50 m/s^2, CC9 1.50 m/s^2 (PTV VISSIM manual, driving behaviour, Wiedemann 99).
+    """
+
+    desired_speed_below_mps: float = _f(10 * MPH_MPS, lo=0.0, hi=20.0,
+                                        doc="desired speeds from limit - this ...")
+    desired_speed_above_mps: float = _f(5 * MPH_MPS, lo=0.0, hi=20.0, doc="... to limit + this")
+    cc1_shift_s: float = _f(0.5, lo=0.0, hi=3.0, doc="lognormal shift of CC1")
+    cc1_log_mean: float = _f(-0.12, lo=-5.0, hi=3.0, doc="mu of ln(CC1 - shift)")
+    cc1_log_sigma: float = _f(0.45, lo=0.01, hi=3.0, doc="sigma of ln(CC1 - shift)")
+    cc1_max_s: float = _f(4.0, lo=0.5, hi=10.0, doc="truncate the long tail (free flow)")
+    cc0_m: float = _f(1.5, lo=0.0, hi=10.0)
+    cc2_m: float = _f(4.0, lo=0.0, hi=20.0)
+    cc3_s: float = _f(-8.0, lo=-30.0, hi=0.0)
+    cc4_mps: float = _f(-0.35, lo=-5.0, hi=0.0)
+    cc5_mps: float = _f(0.35, lo=0.0, hi=5.0)
+    cc6: float = _f(11.44, lo=0.0, hi=30.0)
+    cc7_mps2: float = _f(0.25, lo=0.0, hi=5.0)
+    cc8_mps2: float = _f(3.5, lo=0.1, hi=10.0)
+    cc9_mps2: float = _f(1.5, lo=0.1, hi=10.0)
+    action_step_s: float = _f(1.0, lo=0.0, hi=3.0,
+                              doc="driver reaction (SUMO actionStepLength); 0 = every step")
+
+
+@dataclass(frozen=True)
+class CavConfig:
+    max_speed_mps: float = _f(55 * MPH_MPS, lo=5.0, hi=45.0,
+                              doc="CAV desired (max) speed; tuned per scenario when "
+                                  "normalisation is on")
+    acc_tau_s: float = _f(1.4, lo=0.1, hi=5.0, doc="SUMO ACC time gap (baseline controller)")
+    cacc_tau_s: float = _f(0.6, lo=0.1, hi=5.0, doc="SUMO CACC time gap (baseline controller)")
+
+
+@dataclass(frozen=True)
+class EnergyConfig:
+    powertrains: list[str] = _f(["cv", "ev", "hev"], choices=("cv", "ev", "hev"))
+    ramp_accel_mps2: float = _f(1.5, lo=0.1, hi=5.0,
+                                doc="warm-up ramp 0 -> first speed, excluded from results")
+    min_duration_s: float = _f(20.0, lo=1.0, hi=3600.0,
+                               doc="shorter traces get status 'failed: too short'")
+    vehicles_per_task: int = _f(400, lo=1, hi=100_000, doc="vehicles per dask task")
+
+
+@dataclass(frozen=True)
+class NormalisationConfig:
+    enabled: bool = _f(False)
+    tolerance: float = _f(0.02, lo=0.001, hi=0.5, doc="|travel-time change| target (METHOD 5)")
+    max_iterations: int = _f(6, lo=1, hi=30)
+    speed_min_mps: float = _f(15.0, lo=1.0, hi=45.0)
+    speed_max_mps: float = _f(33.0, lo=1.0, hi=45.0)
+
+
+@dataclass(frozen=True)
+class Workflow:
+    study: StudyConfig = field(default_factory=StudyConfig)
+    road: RoadConfig = field(default_factory=RoadConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    humans: HumanConfig = field(default_factory=HumanConfig)
+    cav: CavConfig = field(default_factory=CavConfig)
+    mpc: dict = field(default_factory=dict)  # passed to pipeline.control.mpc.MPCSettings
+    energy: EnergyConfig = field(default_factory=EnergyConfig)
+    normalisation: NormalisationConfig = field(default_factory=NormalisationConfig)
+    source: str = "<defaults>"
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.pop("source")
+        return d
+
+
+_SECTIONS = {
+    "study": StudyConfig, "road": RoadConfig, "vehicle": VehicleConfig, "humans": HumanConfig,
+    "cav": CavConfig, "energy": EnergyConfig, "normalisation": NormalisationConfig,
+}
+
+
+def _rule(f: dataclasses.Field, typ: Any) -> str:
+    m = f.metadata
+    parts = [getattr(typ, "__name__", str(typ))]
+    if m.get("choices"):
+        parts.append("one of " + ", ".join(map(repr, m["choices"])))
+    if m.get("lo") is not None or m.get("hi") is not None:
+        parts.append(f"in [{m.get('lo')}, {m.get('hi')}]")
+    return " ".join(parts)
+
+
+def _check_scalar(value: Any, typ: type, f: dataclasses.Field, where: str, full: str) -> Any:
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: '{full}' must be true or false, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: '{full}' must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: '{full}' must be finite, got {value!r}")
+    elif typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: '{full}' must be an integer, got {value!r}")
+    elif typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: '{full}' must be a string, got {value!r}")
+    m = f.metadata
+    if m.get("choices") and value not in m["choices"]:
+        raise ConfigError(f"{where}: '{full}' = {value!r} is not allowed; "
+                          f"expected one of {', '.join(map(repr, m['choices']))}")
+    lo, hi = m.get("lo"), m.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{where}: '{full}' = {value!r} is out of range; "
+                          f"allowed {_rule(f, typ)}")
+    return value
+
+
+def _build_section(cls: type, raw: dict, where: str, section: str) -> Any:
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: [{section}] must be a table")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key '{section}.{unknown[0]}'; "
+                          f"allowed keys in [{section}]: {', '.join(fields)}")
+    values = {}
+    for name, value in raw.items():
+        f, typ, full = fields[name], hints[name], f"{section}.{name}"
+        if get_origin(typ) is list:
+            (item,) = get_args(typ)
+            if not isinstance(value, list) or not value:
+                raise ConfigError(f"{where}: '{full}' must be a non-empty list of "
+                                  f"{_rule(f, item)}, got {value!r}")
+            values[name] = [_check_scalar(v, item, f, where, full) for v in value]
+            if len(set(values[name])) != len(values[name]):
+                raise ConfigError(f"{where}: '{full}' has duplicate entries: {value!r}")
+        else:
+            values[name] = _check_scalar(value, typ, f, where, full)
+    return cls(**values)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``section.key=value`` where value is TOML (``[500, 1000]``, ``true``, ``"x"``).
+
+    A bare word that is not valid TOML is taken as a string, so ``--set study.name=demo`` works.
+    """
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"override '{text}': expected section.key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_workflow(path: str | Path | None, overrides: list[str] = ()) -> Workflow:
+    """Load, override and validate a workflow; raises ``ConfigError`` naming file and key."""
+    where = str(path) if path else "<defaults>"
+    raw: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{where}: workflow file not found")
+        try:
+            raw = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{where}: not valid TOML: {e}") from None
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = raw
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override '{text}': '{k}' is not a table")
+        node[keys[-1]] = value
+        where = f"{where} (with --set overrides)" if "--set" not in where else where
+
+    allowed = set(_SECTIONS) | {"mpc"}
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise ConfigError(f"{where}: unknown section [{unknown[0]}]; "
+                          f"allowed sections: {', '.join(sorted(allowed))}")
+    sections = {name: _build_section(cls, raw.get(name, {}), where, name)
+                for name, cls in _SECTIONS.items()}
+    mpc = raw.get("mpc", {})
+    if not isinstance(mpc, dict):
+        raise ConfigError(f"{where}: [mpc] must be a table")
+    wf = Workflow(**sections, mpc=mpc, source=where)
+    _cross_checks(wf, where)
+    return wf
+
+
+def _cross_checks(wf: Workflow, where: str) -> None:
+    r, h = wf.road, wf.humans
+    if 2 * r.boundary_m >= r.length_m:
+        raise ConfigError(f"{where}: 'road.boundary_m' = {r.boundary_m} leaves no control "
+                          f"volume on a {r.length_m} m road; must be < road.length_m / 2")
+    if h.desired_speed_below_mps >= r.speed_limit_mps:
+        raise ConfigError(f"{where}: 'humans.desired_speed_below_mps' must be below "
+                          f"road.speed_limit_mps ({r.speed_limit_mps})")
+    if h.action_step_s and abs(h.action_step_s / r.step_s - round(h.action_step_s / r.step_s)) > 1e-9:
+        raise ConfigError(f"{where}: 'humans.action_step_s' = {h.action_step_s} must be a "
+                          f"multiple of road.step_s ({r.step_s})")
+    n = wf.normalisation
+    if n.speed_min_mps >= n.speed_max_mps:
+        raise ConfigError(f"{where}: 'normalisation.speed_min_mps' must be < speed_max_mps")
+    if "mpc" in wf.study.cav_controllers and wf.mpc:
+        from pipeline.control.mpc import settings_from_dict
+
+        try:
+            settings_from_dict(wf.mpc)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: [mpc]: {e}") from None
