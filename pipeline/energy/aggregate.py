@@ -1,0 +1,184 @@
+"""Fleet energy figures from the per-vehicle energy table: ``DIR/fleet.parquet``.
+
+One row per scenario and powertrain (METHOD 7, figures 4 and 6).
+
+Averaging
+---------
+A fleet's energy use is **distance-weighted**: the group's total energy over its total distance,
+``sum(fuel) / sum(distance)`` and likewise for electricity and energy, i.e. the fuel economy of
+the group as if it were one vehicle. It equals the distance-weighted mean of the per-vehicle
+figures and, unlike a plain mean of per-vehicle L/100 km, cannot be swung by a few short traces.
+Only vehicles with status ``ok`` enter the sums; the counts of failed and excluded vehicles sit
+beside the figures so a reader sees what was left out.
+
+Groups: ``all`` (every ok vehicle), ``human`` and ``cav`` (by the trajectory's ``driver``).
+Columns ``fuel_l_per_100km_<group>`` (SOC-corrected fuel, as in the energy table),
+``electricity_kwh_per_100km_<group>``, ``energy_mj_per_km_<group>``, ``distance_km_<group>``
+and ``n_<group>``.
+
+Savings and improvement
+-----------------------
+``savings_pct_<group> = 100 (1 - E_group / E_baseline)`` on ``energy_mj_per_km`` (fuel or
+battery energy, whichever the powertrain uses), where the baseline is the all-vehicle figure of
+the 0 % penetration scenario(s) at the same flow, matched on ``scenarios.parquet``: same flow,
+seed and CAV controller if such a scenario exists, else same flow and seed (the controller is
+irrelevant without CAVs), else same flow, pooling every seed (totals over totals). The ids used
+are in ``baseline_scenario_ids``. ``savings_pct_human`` thus measures how much humans gain from
+driving among CAVs. ``cav_improvement_pct = 100 (1 - E_cav / E_human)`` compares the two groups
+within the same scenario. All are NaN where a group or baseline is missing.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline import store
+
+GROUPS = ("all", "human", "cav")
+SCENARIO_KEYS = ("flow_vph", "penetration", "seed", "cav_controller")
+
+# Per-vehicle quantities summed per group; the fuel is the SOC-corrected one (see stage docs).
+_SUMS = {"fuel_l": "fuel_soc_corrected_l", "electricity_kwh": "electricity_kwh",
+         "energy_mj": "energy_mj", "distance_m": "distance_m"}
+
+
+def read_scenarios(out_dir: Path) -> dict[str, dict]:
+    """``scenarios.parquet`` (or, while the traffic stage runs, ``scenarios/*.parquet``) as
+    scenario id -> row dict; empty when neither exists."""
+    out_dir = Path(out_dir)
+    path = out_dir / "scenarios.parquet"
+    if path.exists():
+        df = pq.read_table(path).to_pandas()
+    else:
+        parts = sorted((out_dir / "scenarios").glob("*.parquet"))
+        if not parts:
+            return {}
+        df = pd.concat([pq.read_table(p).to_pandas() for p in parts], ignore_index=True)
+    return {str(r["scenario_id"]): r for r in df.to_dict("records")}
+
+
+def _group_sums(energy: pd.DataFrame) -> pd.DataFrame:
+    """Totals per (scenario, powertrain, group) over ok rows, as a wide frame."""
+    ok = energy[energy["status"] == "ok"]
+    cols = list(_SUMS.values())
+    by_driver = ok.groupby(["scenario_id", "powertrain", "driver"])[cols].sum()
+    by_driver["n"] = ok.groupby(["scenario_id", "powertrain", "driver"]).size()
+    total = by_driver.groupby(level=["scenario_id", "powertrain"]).sum()
+    total["driver"] = "all"
+    total = total.set_index("driver", append=True)
+    sums = pd.concat([total, by_driver]).rename(columns={v: k for k, v in _SUMS.items()})
+    wide = sums.unstack("driver")
+    wide.columns = [f"{q}_{g}" for q, g in wide.columns]
+    for g in GROUPS:  # a scenario may have no CAVs (or no humans): keep the columns anyway
+        for q in (*_SUMS, "n"):
+            if f"{q}_{g}" not in wide.columns:
+                wide[f"{q}_{g}"] = 0.0
+    return wide
+
+
+def _counts(energy: pd.DataFrame) -> pd.DataFrame:
+    kind = energy["status"].str.split(":", n=1).str[0]
+    c = pd.crosstab([energy["scenario_id"], energy["powertrain"]], kind)
+    out = pd.DataFrame(index=c.index)
+    out["n_vehicles"] = c.sum(axis=1)
+    for k in ("ok", "failed", "excluded"):
+        out[f"n_{k}"] = c[k] if k in c.columns else 0
+    return out
+
+
+def _ratio(num: pd.Series, den: pd.Series, scale: float) -> pd.Series:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (num / den * scale).where(den > 0)
+
+
+def _baselines(scen: pd.DataFrame) -> dict[str, list[str]]:
+    """Scenario id -> ids of its 0 % penetration baseline(s), per the rule in the docstring."""
+    if scen.empty or "penetration" not in scen.columns:
+        return {}
+    s = scen.copy()
+    s["flow_key"] = s["flow_vph"].round(6)
+    zero = s[s["penetration"].abs() < 1e-9]
+    out = {}
+    for sid, row in s.iterrows():
+        same_flow = zero[zero["flow_key"] == row["flow_key"]]
+        same_seed = same_flow[same_flow["seed"] == row["seed"]]
+        same_ctrl = same_seed[same_seed["cav_controller"] == row["cav_controller"]]
+        for cand in (same_ctrl, same_seed, same_flow):
+            if len(cand):
+                out[sid] = sorted(cand.index)
+                break
+    return out
+
+
+def fleet_table(energy: pd.DataFrame, scenarios: pd.DataFrame | None = None) -> pd.DataFrame:
+    """The fleet table from an energy table (``schema.ENERGY`` rows) and the scenario table.
+
+    Pure: no I/O. ``scenarios`` may be ``None`` (then no savings can be matched).
+    """
+    if energy.empty:
+        return pd.DataFrame()
+    wide = _group_sums(energy).join(_counts(energy), how="right").fillna(
+        {f"{q}_{g}": 0.0 for g in GROUPS for q in (*_SUMS, "n")})
+    fleet = pd.DataFrame(index=wide.index)
+    for c in ("n_vehicles", "n_ok", "n_failed", "n_excluded"):
+        fleet[c] = wide[c].astype("int64")
+    for g in GROUPS:
+        dist = wide[f"distance_m_{g}"]
+        fleet[f"n_{g}"] = wide[f"n_{g}"].astype("int64")
+        fleet[f"distance_km_{g}"] = dist / 1000.0
+        fleet[f"fuel_l_per_100km_{g}"] = _ratio(wide[f"fuel_l_{g}"], dist, 1e5)
+        fleet[f"electricity_kwh_per_100km_{g}"] = _ratio(wide[f"electricity_kwh_{g}"], dist, 1e5)
+        fleet[f"energy_mj_per_km_{g}"] = _ratio(wide[f"energy_mj_{g}"], dist, 1e3)
+    fleet = fleet.reset_index()
+
+    scen = pd.DataFrame(columns=["scenario_id", *SCENARIO_KEYS]) if scenarios is None \
+        else scenarios
+    scen = scen.drop_duplicates("scenario_id").set_index("scenario_id")
+    for k in SCENARIO_KEYS:
+        fleet[k] = fleet["scenario_id"].map(scen[k]) if k in scen.columns else np.nan
+
+    # Baseline energy per powertrain: pooled totals over the matched 0 % scenarios.
+    base_ids = _baselines(scen) if len(scen) else {}
+    totals = wide[["energy_mj_all", "distance_m_all"]]
+    base_e, base_str = [], []
+    for sid, pt in zip(fleet["scenario_id"], fleet["powertrain"]):
+        ids = [i for i in base_ids.get(sid, []) if (i, pt) in totals.index]
+        base_str.append(",".join(ids))
+        if ids:
+            t = totals.loc[[(i, pt) for i in ids]].sum()
+            base_e.append(t["energy_mj_all"] / t["distance_m_all"] * 1e3
+                          if t["distance_m_all"] > 0 else math.nan)
+        else:
+            base_e.append(math.nan)
+    base = pd.Series(base_e, index=fleet.index, dtype="float64")
+    fleet["baseline_scenario_ids"] = base_str
+    fleet["baseline_energy_mj_per_km"] = base
+    for g in GROUPS:
+        fleet[f"savings_pct_{g}"] = 100.0 * (1.0 - fleet[f"energy_mj_per_km_{g}"] / base)
+    fleet["cav_improvement_pct"] = 100.0 * (
+        1.0 - fleet["energy_mj_per_km_cav"] / fleet["energy_mj_per_km_human"])
+    lead = ["scenario_id", *SCENARIO_KEYS, "powertrain"]
+    return fleet[lead + [c for c in fleet.columns if c not in lead]].sort_values(
+        ["scenario_id", "powertrain"], ignore_index=True)
+
+
+def write_fleet(out_dir: Path) -> pd.DataFrame:
+    """Rebuild ``DIR/fleet.parquet`` from ``DIR/energy/`` and ``DIR/scenarios.parquet``."""
+    out_dir = Path(out_dir)
+    try:
+        energy = store.read_dataset(out_dir, "energy")
+    except FileNotFoundError:
+        return pd.DataFrame()
+    scen = read_scenarios(out_dir)
+    scenarios = pd.DataFrame(list(scen.values())) if scen else None
+    fleet = fleet_table(energy, scenarios)
+    if not fleet.empty:
+        store.write_table_atomic(pa.Table.from_pandas(fleet, preserve_index=False),
+                                 out_dir / "fleet.parquet")
+    return fleet

@@ -1,0 +1,356 @@
+"""The energy stage: every vehicle's drive cycle through every powertrain FMU, on dask.
+
+``run_energy`` reads ``DIR/trajectories/``, writes ``DIR/energy/`` (``schema.ENERGY``, one row
+per vehicle per powertrain, one partition per scenario) and ``DIR/fleet.parquet``
+(:mod:`pipeline.energy.aggregate`).
+
+How the work is cut and why
+---------------------------
+* A task is one scenario's chunk of ``energy.vehicles_per_task`` vehicles. The task gets only
+  the scenario id and the chunk's vehicle ids and reads its own rows from the scenario's
+  partition (a Parquet filter on ``vehicle_id``), so trajectories never travel through the
+  scheduler and the driver never holds more than the vehicle-id column of one scenario. Chunks
+  of hundreds of vehicles keep dask's per-task overhead (~1 ms) negligible against the
+  per-vehicle model time.
+* Each worker process loads each FMU once (``_RUNNERS``, a per-process cache keyed by runner,
+  FMU path and file mtime) and reuses the instance for every vehicle; the runner resets the
+  model between cycles. Instances are never freed: fmpy's ``freeInstance`` unloads the shared
+  library and re-instantiating afterwards crashes (FIELD-NOTES).
+* Tasks are submitted with ``retries=3``; a worker that dies mid-task has its tasks rescheduled
+  on the others, so no vehicle is lost. A scenario's partition is written atomically by the
+  driver (``store.write_partition``) only when all its chunks are back, after checking that it
+  holds exactly vehicles x powertrains rows; a re-run skips scenarios whose partition exists.
+* Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` returns a status,
+  and a model error on one vehicle fails only that vehicle-powertrain row.
+
+Cluster and file system
+-----------------------
+By default a ``LocalCluster`` of ``workers`` (default: one per core) single-threaded worker
+processes is started and closed. With ``scheduler`` the stage connects to an existing cluster
+instead; its workers must see ``DIR`` and the FMU files under the same paths as the driver (a
+shared file system), since tasks read trajectories and FMUs by path.
+
+Reported per-100 km figures
+---------------------------
+``fuel_l_per_100km`` uses the SOC-corrected fuel (``fuel_soc_corrected_l``; equal to
+``fuel_l`` for the CV, 0 for the EV), because for the charge-sustaining HEV the raw fuel hides a
+small battery imbalance (METHOD 6). ``electricity_kwh_per_100km`` is net battery energy.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import os
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline import store
+from pipeline.energy.cycle import CycleRules, build_cycle
+from pipeline.schema import ENERGY
+
+DEFAULT_RUNNER = "pipeline.energy.fmu_runner:PowertrainFMU"
+
+# The runner's result keys copied into the energy table as they are.
+_RESULT_KEYS = ("distance_m", "duration_s", "fuel_l", "electricity_kwh", "soc_delta",
+                "fuel_soc_corrected_l", "energy_mj", "max_trace_error_mps")
+
+_TRAJECTORY_COLUMNS = ["vehicle_id", "time_s", "position_m", "speed_mps", "driver"]
+
+
+@dataclass(frozen=True)
+class ChunkTask:
+    """One unit of dask work: a scenario's chunk of vehicles, described by reference only."""
+
+    out_dir: str
+    scenario_id: str
+    vehicle_ids: tuple[str, ...]
+    rules: CycleRules
+    fmu_paths: tuple[tuple[str, str], ...]  # (powertrain, FMU path), in output order
+    runner: str = DEFAULT_RUNNER
+
+
+# ---- worker side -------------------------------------------------------------------------
+
+# Per-process cache of loaded models: (runner, fmu path, mtime_ns) -> instance.
+_RUNNERS: dict[tuple[str, str, int], Any] = {}
+
+
+def _load_factory(spec: str):
+    module, _, name = spec.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _get_runner(spec: str, fmu_path: str):
+    # mtime in the key: a rebuilt FMU must not be served by the instance of the old one.
+    key = (spec, fmu_path, os.stat(fmu_path).st_mtime_ns)
+    inst = _RUNNERS.get(key)
+    if inst is None:
+        inst = _RUNNERS[key] = _load_factory(spec)(fmu_path)
+    return inst
+
+
+def _drop_runner(spec: str, fmu_path: str) -> None:
+    """Forget an instance after a model error (without freeing it, see the module docs)."""
+    for key in [k for k in _RUNNERS if k[0] == spec and k[1] == fmu_path]:
+        del _RUNNERS[key]
+
+
+def _read_chunk(task: ChunkTask) -> pa.Table:
+    path = store.partition_path(Path(task.out_dir), "trajectories", task.scenario_id)
+    table = pq.read_table(path, columns=_TRAJECTORY_COLUMNS,
+                          filters=[("vehicle_id", "in", list(task.vehicle_ids))])
+    return table.sort_by([("vehicle_id", "ascending"), ("time_s", "ascending")])
+
+
+def _split_vehicles(table: pa.Table) -> dict[str, tuple[int, int]]:
+    """Row span [start, stop) of each vehicle in a table sorted by vehicle id."""
+    if table.num_rows == 0:
+        return {}
+    enc = table.column("vehicle_id").combine_chunks().dictionary_encode()
+    codes = enc.indices.to_numpy()
+    starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
+    stops = np.r_[starts[1:], len(codes)]
+    names = enc.dictionary.to_pylist()
+    return {names[codes[s]]: (int(s), int(e)) for s, e in zip(starts, stops)}
+
+
+def _empty_result() -> dict[str, float]:
+    return {k: math.nan for k in _RESULT_KEYS}
+
+
+def evaluate_chunk(task: ChunkTask) -> pa.Table:
+    """Run every vehicle of ``task`` through every powertrain; one row per pair (ENERGY).
+
+    Runs on a dask worker. Per-vehicle problems become row statuses; only an unreadable
+    partition or a missing runner module raises (and is retried by dask).
+    """
+    table = _read_chunk(task)
+    spans = _split_vehicles(table)
+    t_all = table.column("time_s").to_numpy()
+    x_all = table.column("position_m").to_numpy()
+    v_all = table.column("speed_mps").to_numpy()
+    drivers = table.column("driver")
+
+    cols: dict[str, list] = {name: [] for name in ENERGY.names}
+    for vid in task.vehicle_ids:
+        span = spans.get(vid)
+        if span is None:
+            outcome, driver = None, ""
+            status = "failed: no trajectory rows"
+        else:
+            s, e = span
+            driver = drivers[s].as_py()
+            outcome = build_cycle(t_all[s:e], x_all[s:e], v_all[s:e], task.rules)
+            status = outcome.status
+        for powertrain, fmu_path in task.fmu_paths:
+            res, row_status = _empty_result(), status
+            if outcome is not None and outcome.ok:
+                cyc = outcome.cycle
+                try:
+                    out = _get_runner(task.runner, fmu_path).run_cycle(
+                        cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
+                    res = {k: float(out.get(k, math.nan)) for k in _RESULT_KEYS}
+                    bad = [k for k in ("distance_m", "energy_mj") if not math.isfinite(res[k])]
+                    if bad:
+                        row_status = f"failed: {powertrain} model returned non-finite {bad[0]}"
+                except Exception as exc:  # one vehicle's model failure must not stop the run
+                    _drop_runner(task.runner, fmu_path)
+                    row_status = f"failed: {powertrain} model error: {type(exc).__name__}: {exc}"
+            dist_m = res["distance_m"]
+            per100 = 1e5 / dist_m if dist_m > 0 else math.nan
+            cols["scenario_id"].append(task.scenario_id)
+            cols["vehicle_id"].append(vid)
+            cols["driver"].append(driver)
+            cols["powertrain"].append(powertrain)
+            for k in _RESULT_KEYS:
+                cols[k].append(res[k])
+            cols["fuel_l_per_100km"].append(res["fuel_soc_corrected_l"] * per100)
+            cols["electricity_kwh_per_100km"].append(res["electricity_kwh"] * per100)
+            cols["status"].append(row_status)
+    return pa.table(cols, schema=ENERGY)
+
+
+# ---- driver side -------------------------------------------------------------------------
+
+def _vehicle_ids(out_dir: Path, scenario_id: str) -> list[str]:
+    path = store.partition_path(out_dir, "trajectories", scenario_id)
+    col = pq.read_table(path, columns=["vehicle_id"], read_dictionary=["vehicle_id"])
+    ids = pc.unique(col.column("vehicle_id").combine_chunks().dictionary_decode())
+    return sorted(ids.to_pylist())
+
+
+def _default_fmu_paths(powertrains: list[str]) -> dict[str, Path]:
+    from pipeline.fmus import ensure_built
+
+    built = ensure_built(Path(__file__).resolve().parents[2] / "fmus")
+    missing = [p for p in powertrains if p not in built]
+    if missing:
+        raise FileNotFoundError(f"no FMU built for powertrain(s) {missing}; built: {sorted(built)}")
+    return {p: Path(built[p]) for p in powertrains}
+
+
+def _rules_by_scenario(wf, out_dir: Path, scenario_ids: list[str]) -> dict[str, CycleRules]:
+    from pipeline.energy.aggregate import read_scenarios
+
+    info = read_scenarios(out_dir)
+    rules = {}
+    unknown = []
+    for sid in scenario_ids:
+        row = info.get(sid)
+        if row is None:
+            unknown.append(sid)
+            rules[sid] = CycleRules.from_workflow(wf)
+        else:
+            rules[sid] = CycleRules.from_workflow(wf, row.get("warmup_end_s"),
+                                                  row.get("duration_s"))
+    if unknown:
+        print(f"energy: warning: no scenarios.parquet row for {len(unknown)} scenario(s) "
+              f"(e.g. {unknown[0]}): warm-up and window rules are off for them",
+              file=sys.stderr)
+    return rules
+
+
+class _Progress:
+    """A one-line counter on stderr: cheap, works in a terminal and in a log file."""
+
+    def __init__(self, n_tasks: int, n_evals: int, enabled: bool):
+        self.n_tasks, self.n_evals, self.enabled = n_tasks, n_evals, enabled
+        self.tasks = self.evals = 0
+        self.t0 = self.last = time.perf_counter()
+
+    def update(self, evals: int) -> None:
+        self.tasks += 1
+        self.evals += evals
+        now = time.perf_counter()
+        if self.enabled and (now - self.last > 0.5 or self.tasks == self.n_tasks):
+            self.last = now
+            rate = self.evals / max(now - self.t0, 1e-9)
+            print(f"\renergy: {self.tasks}/{self.n_tasks} tasks, {self.evals}/{self.n_evals} "
+                  f"vehicle-powertrain evaluations, {rate:.0f}/s", end="", file=sys.stderr,
+                  flush=True)
+
+    def close(self) -> None:
+        if self.enabled and self.tasks:
+            print(file=sys.stderr, flush=True)
+
+
+def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | None = None,
+               progress: bool = True, *, fmu_paths: dict[str, Path] | None = None,
+               runner: str = DEFAULT_RUNNER) -> pd.DataFrame:
+    """Evaluate every trajectory under ``out_dir`` with every powertrain; return the fleet table.
+
+    ``scheduler`` is a dask scheduler address (else a local cluster of ``workers`` processes,
+    default one per core). ``fmu_paths`` overrides the built FMUs (default:
+    ``pipeline.fmus.ensure_built``); ``runner`` names the model class as ``module:Class`` and
+    exists so that other model back-ends (or test doubles) can be plugged in.
+    Raises ``RuntimeError`` after writing every complete scenario if some chunk kept failing.
+    """
+    from pipeline.energy.aggregate import write_fleet
+
+    out_dir = Path(out_dir)
+    scenario_ids = store.list_partitions(out_dir, "trajectories")
+    if not scenario_ids:
+        raise FileNotFoundError(f"{out_dir / 'trajectories'}: no trajectory partitions "
+                                f"(run the traffic stage first)")
+    if (out_dir / "energy").exists():
+        store.remove_stale_temporaries(out_dir / "energy")
+    todo = [s for s in scenario_ids if not store.has_partition(out_dir, "energy", s)]
+    skipped = len(scenario_ids) - len(todo)
+    if progress and skipped:
+        print(f"energy: {skipped} scenario(s) already done, skipped", file=sys.stderr)
+
+    if todo:
+        powertrains = list(wf.energy.powertrains)
+        paths = fmu_paths if fmu_paths is not None else _default_fmu_paths(powertrains)
+        fmu_pairs = tuple((p, str(Path(paths[p]).resolve())) for p in powertrains)
+        rules = _rules_by_scenario(wf, out_dir, todo)
+        _run_tasks(out_dir, todo, rules, fmu_pairs, runner, wf.energy.vehicles_per_task,
+                   scheduler, workers, progress)
+    return write_fleet(out_dir)
+
+
+def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRules],
+               fmu_pairs: tuple[tuple[str, str], ...], runner: str, per_task: int,
+               scheduler: str | None, workers: int | None, progress: bool) -> None:
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                               processes=True, dashboard_address=None)
+        client = Client(cluster)
+    else:
+        client = Client(scheduler)
+    try:
+        run_token = uuid.uuid4().hex[:8]  # keys unique per run on a long-lived scheduler
+        futures = {}
+        pending: dict[str, int] = {}
+        expected: dict[str, int] = {}
+        results: dict[str, list[pa.Table]] = {}
+        n_evals = 0
+        # Submitted scenario by scenario: dask favours earlier submissions, so scenarios
+        # complete (and are written and freed) roughly in order.
+        for sid in scenario_ids:
+            ids = _vehicle_ids(out_dir, sid)
+            chunks = [tuple(ids[i:i + per_task]) for i in range(0, len(ids), per_task)]
+            expected[sid] = len(ids) * len(fmu_pairs)
+            pending[sid] = len(chunks)
+            results[sid] = []
+            n_evals += expected[sid]
+            for k, chunk in enumerate(chunks):
+                task = ChunkTask(str(out_dir.resolve()), sid, chunk, rules[sid], fmu_pairs, runner)
+                fut = client.submit(evaluate_chunk, task, key=f"energy-{run_token}-{sid}-{k}",
+                                    retries=3, pure=False)
+                futures[fut] = sid
+        meter = _Progress(len(futures), n_evals, progress)
+        errors: list[str] = []
+        for fut in as_completed(list(futures)):
+            sid = futures.pop(fut)
+            try:
+                table = fut.result()
+            except Exception as exc:  # the chunk failed on every retry: report, keep going
+                errors.append(f"{sid}: {type(exc).__name__}: {exc}")
+                pending[sid] = -1
+                continue
+            finally:
+                fut.release()
+            if pending[sid] < 0:
+                continue
+            results[sid].append(table)
+            pending[sid] -= 1
+            meter.update(table.num_rows)
+            if pending[sid] == 0:
+                _write_scenario(out_dir, sid, results.pop(sid), expected[sid])
+        meter.close()
+        if errors:
+            raise RuntimeError(f"energy: {len(errors)} chunk(s) failed after retries; their "
+                               f"scenarios were not written (re-run to retry): "
+                               + "; ".join(errors[:5]))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_rows: int) -> None:
+    table = pa.concat_tables(tables) if tables else ENERGY.empty_table()
+    # Reconciliation: rows out == vehicles in x powertrains, each pair exactly once.
+    if table.num_rows != expected_rows:
+        raise AssertionError(f"energy {sid}: {table.num_rows} rows, expected {expected_rows}")
+    pairs = table.select(["vehicle_id", "powertrain"]).group_by(
+        ["vehicle_id", "powertrain"]).aggregate([])
+    if pairs.num_rows != expected_rows:
+        raise AssertionError(f"energy {sid}: duplicated (vehicle, powertrain) rows")
+    table = table.sort_by([("vehicle_id", "ascending"), ("powertrain", "ascending")])
+    store.write_partition(out_dir, "energy", sid, table)

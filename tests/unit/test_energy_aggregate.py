@@ -1,0 +1,103 @@
+"""Fleet aggregation: distance weighting, groups, counts, baselines and improvement."""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+import pytest
+
+from pipeline.energy.aggregate import fleet_table
+
+
+def row(sid, vid, driver, pt, dist_m, fuel_l=0.0, kwh=0.0, mj=None, status="ok"):
+    mj = fuel_l * 32.0 + kwh * 3.6 if mj is None else mj
+    nan = float("nan")
+    if status != "ok":
+        dist_m = fuel_l = kwh = mj = nan
+    return dict(scenario_id=sid, vehicle_id=vid, driver=driver, powertrain=pt,
+                distance_m=dist_m, fuel_l=fuel_l, fuel_soc_corrected_l=fuel_l,
+                electricity_kwh=kwh, energy_mj=mj, status=status)
+
+
+SCEN = pd.DataFrame([
+    dict(scenario_id="f1-p0-s1", flow_vph=1000.0, penetration=0.0, seed=1, cav_controller="mpc"),
+    dict(scenario_id="f1-p5-s1", flow_vph=1000.0, penetration=0.5, seed=1, cav_controller="mpc"),
+    dict(scenario_id="f2-p5-s1", flow_vph=2000.0, penetration=0.5, seed=1, cav_controller="mpc"),
+    dict(scenario_id="f2-p0-s2", flow_vph=2000.0, penetration=0.0, seed=2, cav_controller="mpc"),
+    dict(scenario_id="f2-p0-s3", flow_vph=2000.0, penetration=0.0, seed=3, cav_controller="mpc"),
+])
+
+
+def energy():
+    rows = [
+        # baseline at 1000 veh/h: two humans, 8 and 6 L/100 km over unequal distances
+        row("f1-p0-s1", "a", "human", "cv", 2000.0, fuel_l=0.16),
+        row("f1-p0-s1", "b", "human", "cv", 1000.0, fuel_l=0.06),
+        # 50 %: a human, a CAV, a failed and an excluded vehicle
+        row("f1-p5-s1", "a", "human", "cv", 2000.0, fuel_l=0.14),
+        row("f1-p5-s1", "b", "cav", "cv", 2000.0, fuel_l=0.10),
+        row("f1-p5-s1", "c", "cav", "cv", 0, status="failed: NaN in speed_mps (1 of 9 samples)"),
+        row("f1-p5-s1", "d", "human", "cv", 0, status="excluded: partial traverse (x)"),
+        # 2000 veh/h, no 0 % at seed 1: pooled over seeds 2 and 3
+        row("f2-p5-s1", "a", "cav", "cv", 1000.0, fuel_l=0.05),
+        row("f2-p0-s2", "a", "human", "cv", 1000.0, fuel_l=0.10),
+        row("f2-p0-s3", "a", "human", "cv", 3000.0, fuel_l=0.18),
+        row("f2-p0-s3", "a", "human", "ev", 3000.0, kwh=0.6),
+    ]
+    return pd.DataFrame(rows)
+
+
+def get(fleet, sid, pt="cv"):
+    return fleet[(fleet.scenario_id == sid) & (fleet.powertrain == pt)].iloc[0]
+
+
+def test_fleet_use_is_distance_weighted():
+    f = fleet_table(energy(), SCEN)
+    b = get(f, "f1-p0-s1")
+    # (0.16 + 0.06) L / 3 km = 7.333 L/100 km (a plain mean of 8 and 6 would say 7)
+    assert b.fuel_l_per_100km_all == pytest.approx(22.0 / 3.0)
+    assert b.energy_mj_per_km_all == pytest.approx(0.22 * 32.0 / 3.0)
+    assert b.n_human == 2 and b.n_cav == 0 and math.isnan(b.fuel_l_per_100km_cav)
+    assert b.savings_pct_all == pytest.approx(0.0)
+    assert math.isnan(b.cav_improvement_pct)
+
+
+def test_groups_counts_savings_and_improvement():
+    f = fleet_table(energy(), SCEN)
+    m = get(f, "f1-p5-s1")
+    assert (m.n_vehicles, m.n_ok, m.n_failed, m.n_excluded) == (4, 2, 1, 1)
+    assert (m.n_all, m.n_human, m.n_cav) == (2, 1, 1)
+    assert m.fuel_l_per_100km_human == pytest.approx(7.0)
+    assert m.fuel_l_per_100km_cav == pytest.approx(5.0)
+    assert m.fuel_l_per_100km_all == pytest.approx(6.0)
+    assert m.baseline_scenario_ids == "f1-p0-s1"
+    assert m.savings_pct_all == pytest.approx(100 * (1 - 6.0 / (22.0 / 3.0)))
+    assert m.savings_pct_human == pytest.approx(100 * (1 - 7.0 / (22.0 / 3.0)))
+    assert m.cav_improvement_pct == pytest.approx(100 * (1 - 5.0 / 7.0))
+    assert (m.flow_vph, m.penetration, m.seed, m.cav_controller) == (1000.0, 0.5, 1, "mpc")
+
+
+def test_baseline_falls_back_to_pooled_seeds_at_the_same_flow():
+    f = fleet_table(energy(), SCEN)
+    m = get(f, "f2-p5-s1")
+    assert m.baseline_scenario_ids == "f2-p0-s2,f2-p0-s3"
+    pooled = (0.10 + 0.18) * 32.0 / 4.0  # MJ/km over 4 km
+    assert m.baseline_energy_mj_per_km == pytest.approx(pooled)
+    # the EV has no rows in the seed-2 baseline: only seed 3 enters its baseline
+    ev = get(f, "f2-p0-s3", "ev")
+    assert ev.electricity_kwh_per_100km_all == pytest.approx(20.0)
+    assert ev.baseline_scenario_ids == "f2-p0-s3"
+
+
+def test_without_scenarios_there_are_no_savings():
+    f = fleet_table(energy(), None)
+    assert len(f) == 6
+    assert f["savings_pct_all"].isna().all()
+    assert f["baseline_scenario_ids"].eq("").all()
+
+
+def test_rows_per_scenario_and_powertrain():
+    f = fleet_table(energy(), SCEN)
+    assert list(zip(f.scenario_id, f.powertrain)) == sorted(
+        set(zip(energy().scenario_id, energy().powertrain)))
