@@ -97,7 +97,7 @@ class HumanConfig:
     cc7_mps2: float = _f(0.25, lo=0.0, hi=5.0)
     cc8_mps2: float = _f(3.5, lo=0.1, hi=10.0)
     cc9_mps2: float = _f(1.5, lo=0.1, hi=10.0)
-    action_step_s: float = _f(1.0, lo=0.0, hi=3.0,
+    action_step_s: float = _f(0.8, lo=0.0, hi=3.0,
                               doc="driver reaction (SUMO actionStepLength); 0 = every step")
 
 

@@ -1,0 +1,224 @@
+"""From a workflow to SUMO inputs: the scenario record, the road network, demand and drivers.
+
+Everything random about a scenario (arrival times, which vehicle is a CAV, each human's desired
+speed and desired time headway) is drawn here, in Python, from one seed, and written into the
+route file before SUMO starts. SUMO itself is then deterministic for a given ``--seed``. W99
+parameters cannot be changed at run time, so each human gets a vehicle type of their own.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from pipeline.config import Workflow
+
+LANE_ID = "road_0"
+EDGE_ID = "road"
+TRAFFIC_DIR = Path(__file__).resolve().parents[2] / "traffic"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One SUMO run: a point of the (flow x penetration x seed x controller) grid."""
+
+    flow_vph: float
+    penetration: float
+    seed: int
+    cav_controller: str  # "mpc" | "acc" | "cacc"
+    cav_max_speed_mps: float
+
+    @property
+    def scenario_id(self) -> str:
+        sid = (f"f{self.flow_vph:04.0f}_p{round(self.penetration * 100):03d}"
+               f"_s{self.seed}_{self.cav_controller}")
+        return sid
+
+
+@dataclass(frozen=True)
+class Demand:
+    """The vehicles that want to enter, in arrival order."""
+
+    vehicle_id: list[str]
+    depart_s: np.ndarray
+    is_cav: np.ndarray  # bool
+    desired_speed_mps: np.ndarray  # humans: drawn; CAVs: the scenario's CAV max speed
+    cc1_s: np.ndarray  # humans: drawn desired time headway; CAVs: NaN
+
+
+def scenarios_of(wf: Workflow) -> list[Scenario]:
+    """The scenario grid of a workflow. A 0% scenario is the same for every CAV controller,
+    so it is run once (under the first controller) and shared as the reference."""
+    out = []
+    for ctrl_i, ctrl in enumerate(wf.study.cav_controllers):
+        for flow in wf.study.flows_vph:
+            for pen in wf.study.penetrations:
+                if pen == 0.0 and ctrl_i > 0:
+                    continue
+                for seed in wf.study.seeds:
+                    out.append(Scenario(flow, pen, seed, ctrl, wf.cav.max_speed_mps))
+    return out
+
+
+def demand_horizon_s(wf: Workflow) -> float:
+    """Demand is generated beyond the measured window to cover the warm-up, which lasts until
+    the first vehicle leaves (a free-flow traverse at the slowest desired speed, plus margin)."""
+    slowest_mps = wf.road.speed_limit_mps - wf.humans.desired_speed_below_mps
+    return wf.study.duration_s + 1.5 * wf.road.length_m / slowest_mps + 60.0
+
+
+def make_demand(wf: Workflow, sc: Scenario) -> Demand:
+    """Poisson arrivals at the entry; each vehicle a CAV with probability ``penetration``."""
+    # The stream depends on (seed, flow) only, not on the penetration, so scenarios that differ
+    # only in penetration see the same arrivals and the same human drivers: differences between
+    # them are due to the CAVs, not to resampled demand (common random numbers).
+    rng = np.random.default_rng([sc.seed, int(round(sc.flow_vph))])
+    horizon_s = demand_horizon_s(wf)
+    rate_per_s = sc.flow_vph / 3600.0
+    n_max = int(rate_per_s * horizon_s * 1.5 + 50)
+    gaps_s = rng.exponential(1.0 / rate_per_s, n_max)
+    depart_s = np.cumsum(gaps_s)
+    u_cav = rng.random(n_max)
+    h = wf.humans
+    lo = wf.road.speed_limit_mps - h.desired_speed_below_mps
+    hi = wf.road.speed_limit_mps + h.desired_speed_above_mps
+    desired = rng.uniform(lo, hi, n_max)
+    cc1 = sample_cc1(rng, h, n_max)
+    keep = depart_s < horizon_s
+    depart_s = np.round(depart_s[keep], 1)  # SUMO departs on the step grid anyway
+    n = int(keep.sum())
+    is_cav = u_cav[:n] < sc.penetration
+    desired = np.where(is_cav, sc.cav_max_speed_mps, desired[:n])
+    cc1 = np.where(is_cav, np.nan, cc1[:n])
+    ids = [f"{'c' if c else 'h'}{i:05d}" for i, c in enumerate(is_cav)]
+    return Demand(ids, depart_s, is_cav, desired, cc1)
+
+
+def sample_cc1(rng: np.random.Generator, h, n: int) -> np.ndarray:
+    """Desired time headway CC1 from a shifted lognormal, truncated at ``cc1_max_s``.
+
+    Truncation by resampling keeps the body of the distribution unchanged.
+    """
+    out = h.cc1_shift_s + rng.lognormal(h.cc1_log_mean, h.cc1_log_sigma, n)
+    bad = out > h.cc1_max_s
+    while bad.any():
+        out[bad] = h.cc1_shift_s + rng.lognormal(h.cc1_log_mean, h.cc1_log_sigma, int(bad.sum()))
+        bad = out > h.cc1_max_s
+    return out
+
+
+def accel_profile(wf: Workflow) -> tuple[list[float], list[float]]:
+    """Speed-dependent maximum acceleration min(b1 + m1 v, b2 + m2 v), as SUMO's
+    ``speedTable``/``maxAccelProfile`` (linearly interpolated, so the breakpoints at the kink
+    and at the top speed reproduce the two MPC bounds of METHOD 3.4 exactly)."""
+    v = wf.vehicle
+    v_knee = (v.accel_b2 - v.accel_b1) / (v.accel_m1 - v.accel_m2)
+    v_top = -v.accel_b2 / v.accel_m2 if v.accel_m2 < 0 else 60.0
+    speeds = [0.0, v_knee, v_top]
+    accels = [v.accel_b1, v.accel_b1 + v.accel_m1 * v_knee, 0.01]
+    return speeds, accels
+
+
+def max_accel_mps2(wf: Workflow, speed_mps: float) -> float:
+    v = wf.vehicle
+    return min(v.accel_b1 + v.accel_m1 * speed_mps, v.accel_b2 + v.accel_m2 * speed_mps)
+
+
+def network_xml(length_m: float, speed_limit_mps: float) -> str:
+    """A straight, flat, single-lane road between two dead ends (SUMO ``net.xml``).
+
+    Written directly, so users need only ``libsumo`` (``netconvert`` ships with the large
+    ``eclipse-sumo`` package)."""
+    L, v = f"{length_m:.2f}", f"{speed_limit_mps:.4f}"
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<!-- Generated by pipeline.traffic.scenario.network_xml: one straight lane, {L} m. -->
+<net version="1.20" limitTurnSpeed="5.50">
+    <location netOffset="0.00,0.00" convBoundary="0.00,0.00,{L},0.00" origBoundary="0.00,0.00,{L},0.00" projParameter="!"/>
+    <edge id="{EDGE_ID}" from="entry" to="exit" priority="1">
+        <lane id="{LANE_ID}" index="0" speed="{v}" length="{L}" shape="0.00,-1.60 {L},-1.60"/>
+    </edge>
+    <junction id="entry" type="dead_end" x="0.00" y="0.00" incLanes="" intLanes="" shape="0.00,0.00 0.00,-3.20"/>
+    <junction id="exit" type="dead_end" x="{L}" y="0.00" incLanes="{LANE_ID}" intLanes="" shape="{L},-3.20 {L},0.00"/>
+</net>
+"""
+
+
+def network_path(wf: Workflow, work_dir: Path) -> Path:
+    """The committed network for the study's default road, else one generated into work_dir."""
+    committed = TRAFFIC_DIR / "road.net.xml"
+    text = network_xml(wf.road.length_m, wf.road.speed_limit_mps)
+    if committed.exists() and committed.read_text() == text:
+        return committed
+    path = Path(work_dir) / "road.net.xml"
+    path.write_text(text)
+    return path
+
+
+def _attrs(**kw) -> str:
+    return " ".join(f"{k}={quoteattr(str(v))}" for k, v in kw.items())
+
+
+def routes_xml(wf: Workflow, sc: Scenario, demand: Demand) -> str:
+    """Vehicle types (one per human, one per CAV controller) and the vehicles."""
+    h, veh = wf.humans, wf.vehicle
+    speeds, accels = accel_profile(wf)
+    common = dict(
+        length=veh.length_m, decel=veh.decel_mps2, emergencyDecel=veh.emergency_decel_mps2,
+        speedDev=0, speedTable=" ".join(f"{s:.4f}" for s in speeds),
+        maxAccelProfile=" ".join(f"{a:.4f}" for a in accels), maxSpeed=45.0,
+    )
+    w99 = dict(carFollowModel="W99", cc2=h.cc2_m, cc3=h.cc3_s, cc4=h.cc4_mps, cc5=h.cc5_mps,
+               cc6=h.cc6, cc7=h.cc7_mps2, cc8=h.cc8_mps2, cc9=h.cc9_mps2)
+    limit = wf.road.speed_limit_mps
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>",
+             f'    <route id="r" edges="{EDGE_ID}"/>']
+    cav_factor = sc.cav_max_speed_mps / limit
+    if sc.cav_controller == "mpc":
+        # Externally driven: SUMO's model only decides insertion. W99 with VISSIM's default
+        # CC1 (0.9 s) lets a CAV enter as close as an attentive human would, so capacity is
+        # not capped by SUMO's insertion rule; once inserted the MPC owns the vehicle.
+        cav_model = dict(w99, cc1=0.9, minGap=h.cc0_m)
+    elif sc.cav_controller == "acc":
+        cav_model = dict(carFollowModel="ACC", tau=wf.cav.acc_tau_s, minGap=2.0)
+    else:
+        cav_model = dict(carFollowModel="CACC", tau=wf.cav.cacc_tau_s, minGap=2.0)
+    lines.append(f"    <vType {_attrs(id='cav', speedFactor=f'{cav_factor:.5f}', **common, **cav_model)}/>")
+    action = {"actionStepLength": h.action_step_s} if h.action_step_s > 0 else {}
+    for vid, cav, v_des, cc1 in zip(demand.vehicle_id, demand.is_cav, demand.desired_speed_mps,
+                                    demand.cc1_s):
+        if cav:
+            continue
+        lines.append(
+            f"    <vType {_attrs(id='t' + vid, speedFactor=f'{v_des / limit:.5f}', minGap=h.cc0_m, cc1=f'{cc1:.4f}', **common, **w99, **action)}/>"
+        )
+    for vid, cav, dep in zip(demand.vehicle_id, demand.is_cav, demand.depart_s):
+        vtype = "cav" if cav else "t" + vid
+        lines.append(f'    <vehicle id="{vid}" type="{vtype}" route="r" depart="{dep:.1f}" '
+                     f'departSpeed="desired" departLane="first"/>')
+    lines.append("</routes>")
+    return "\n".join(lines) + "\n"
+
+
+def sumo_args(net: Path, routes: Path, wf: Workflow, sc: Scenario) -> list[str]:
+    return [
+        "sumo", "-n", str(net), "-r", str(routes),
+        "--step-length", str(wf.road.step_s),
+        # Ballistic position update integrates with the mean speed over a step, matching the
+        # MPC's model; SUMO also forces it whenever an action step length is set.
+        "--step-method.ballistic", "true",
+        "--seed", str(sc.seed),
+        # Collisions are detected and reported, never resolved by teleporting (which would
+        # hide them); the run continues so every collision is counted.
+        "--collision.action", "warn", "--collision.check-junctions", "false",
+        "--time-to-teleport", "-1",
+        "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+        "--max-depart-delay", "-1",
+    ]
+
+
+def stopping_distance_m(speed_mps: float, decel_mps2: float) -> float:
+    return speed_mps * speed_mps / (2.0 * decel_mps2) if decel_mps2 > 0 else math.inf
