@@ -29,14 +29,13 @@ class Scenario:
     flow_vph: float
     penetration: float
     seed: int
-    cav_controller: str  # "mpc" | "acc" | "cacc"
+    cav_controller: str  # "mpc" | "acc" | "cacc"; "none" for the all-human reference
     cav_max_speed_mps: float
 
     @property
     def scenario_id(self) -> str:
-        sid = (f"f{self.flow_vph:04.0f}_p{round(self.penetration * 100):03d}"
-               f"_s{self.seed}_{self.cav_controller}")
-        return sid
+        ctrl = "human" if self.cav_controller == "none" else self.cav_controller
+        return f"f{self.flow_vph:04.0f}_p{round(self.penetration * 100):03d}_s{self.seed}_{ctrl}"
 
 
 @dataclass(frozen=True)
@@ -52,7 +51,7 @@ class Demand:
 
 def scenarios_of(wf: Workflow) -> list[Scenario]:
     """The scenario grid of a workflow. A 0% scenario is the same for every CAV controller,
-    so it is run once (under the first controller) and shared as the reference."""
+    so it is run once (controller "none") and shared as the reference."""
     out = []
     for ctrl_i, ctrl in enumerate(wf.study.cav_controllers):
         for flow in wf.study.flows_vph:
@@ -60,7 +59,8 @@ def scenarios_of(wf: Workflow) -> list[Scenario]:
                 if pen == 0.0 and ctrl_i > 0:
                     continue
                 for seed in wf.study.seeds:
-                    out.append(Scenario(flow, pen, seed, ctrl, wf.cav.max_speed_mps))
+                    out.append(Scenario(flow, pen, seed, "none" if pen == 0.0 else ctrl,
+                                        wf.cav.max_speed_mps))
     return out
 
 
@@ -184,8 +184,10 @@ def routes_xml(wf: Workflow, sc: Scenario, demand: Demand) -> str:
         cav_model = dict(w99, cc1=0.9, minGap=h.cc0_m)
     elif sc.cav_controller == "acc":
         cav_model = dict(carFollowModel="ACC", tau=wf.cav.acc_tau_s, minGap=2.0)
-    else:
+    elif sc.cav_controller == "cacc":
         cav_model = dict(carFollowModel="CACC", tau=wf.cav.cacc_tau_s, minGap=2.0)
+    else:  # no CAVs in this scenario; the type is declared but unused
+        cav_model = dict(w99, cc1=0.9, minGap=h.cc0_m)
     lines.append(f"    <vType {_attrs(id='cav', speedFactor=f'{cav_factor:.5f}', **common, **cav_model)}/>")
     action = {"actionStepLength": h.action_step_s} if h.action_step_s > 0 else {}
     for vid, cav, v_des, cc1 in zip(demand.vehicle_id, demand.is_cav, demand.desired_speed_mps,

@@ -1,0 +1,103 @@
+"""Real SUMO runs (libsumo) on tiny workflows: outputs, determinism, collisions, resume."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline import store
+from pipeline.config import load_workflow
+from pipeline.schema import SCENARIO, TRAJECTORY
+from pipeline.traffic.stage import run_traffic
+
+pytestmark = pytest.mark.integration
+ROOT = Path(__file__).resolve().parents[2]
+TINY = ["study.flows_vph=[1800]", "study.penetrations=[0.0]", "study.duration_s=200",
+        "study.seeds=[1]"]
+
+
+def _wf(extra=()):
+    return load_workflow(ROOT / "workflows" / "smoke.toml", TINY + list(extra))
+
+
+def test_outputs_schema_and_no_collisions(tmp_path):
+    table = run_traffic(_wf(), tmp_path, progress=False)
+    assert list(table.columns) == SCENARIO.names
+    row = table.iloc[0]
+    assert row["collisions"] == 0 and row["inserted"] > 0
+    assert 0 < row["supported_flow_vph"] < 2500
+    assert row["mean_travel_time_s"] > 2650 / 30  # cannot beat 30 m/s through 2.65 km
+    traj = store.read_dataset(tmp_path, "trajectories")
+    assert set(TRAJECTORY.names) <= set(traj.columns)
+    assert set(traj["driver"]) == {"human"}
+    # 0.1 s rows, each vehicle once per step
+    assert not traj.duplicated(["vehicle_id", "time_s"]).any()
+    dt = traj.groupby("vehicle_id")["time_s"].diff().dropna().round(6)
+    assert set(dt.unique()) == {0.1}
+    assert (traj["gap_m"].dropna() > 0).all()
+    manifest = store.read_json(tmp_path / "manifest.json")
+    assert manifest["config"]["study"]["flows_vph"] == [1800.0]
+    assert "libsumo" in manifest["versions"]
+
+
+def test_same_seed_same_output_other_seed_differs(tmp_path):
+    run_traffic(_wf(), tmp_path / "a", progress=False)
+    run_traffic(_wf(), tmp_path / "b", progress=False)
+    run_traffic(_wf(["study.seeds=[2]"]), tmp_path / "c", progress=False)
+    a = store.read_dataset(tmp_path / "a", "trajectories")
+    b = store.read_dataset(tmp_path / "b", "trajectories")
+    c = store.read_dataset(tmp_path / "c", "trajectories")
+    pd.testing.assert_frame_equal(a, b)
+    assert len(a) != len(c) or not a["position_m"].equals(c["position_m"])
+
+
+def test_rerun_skips_finished_scenarios(tmp_path):
+    run_traffic(_wf(), tmp_path, progress=False)
+    part = store.partition_path(tmp_path, "trajectories", "f1800_p000_s1_human")
+    mtime = part.stat().st_mtime_ns
+    run_traffic(_wf(), tmp_path, progress=False)
+    assert part.stat().st_mtime_ns == mtime
+
+
+def test_other_config_in_same_folder_is_refused(tmp_path):
+    run_traffic(_wf(), tmp_path, progress=False)
+    with pytest.raises(RuntimeError, match="different configuration"):
+        run_traffic(_wf(["road.boundary_m=400"]), tmp_path, progress=False)
+
+
+def test_killed_run_resumes_without_loss_or_duplicates(tmp_path):
+    """Kill the whole process group part-way (as a crash would), restart, and compare with an
+    uninterrupted run: same scenarios, same rows, nothing duplicated or corrupt."""
+    overrides = ["study.flows_vph=[1000,1400,1800]", "study.penetrations=[0.0]",
+                 "study.duration_s=300"]
+    args = [sys.executable, "-m", "pipeline.cli", "run", "traffic", "-w",
+            str(ROOT / "workflows" / "smoke.toml"), "--workers", "1", "-q"]
+    for o in overrides:
+        args += ["--set", o]
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(args + ["--out", str(out)], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not list((out / "scenarios").glob("*.parquet")):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = store.list_partitions(out, "trajectories")
+    assert 1 <= len(done_before) < 3, "kill came too late to test resume"
+    subprocess.run(args + ["--out", str(out)], check=True, capture_output=True)
+    ref = tmp_path / "ref"
+    subprocess.run(args + ["--out", str(ref)], check=True, capture_output=True)
+    assert store.list_partitions(out, "trajectories") == store.list_partitions(ref, "trajectories")
+    assert not list(out.rglob("*.tmp"))
+    a = store.read_dataset(out, "trajectories").sort_values(["scenario_id", "time_s", "vehicle_id"])
+    b = store.read_dataset(ref, "trajectories").sort_values(["scenario_id", "time_s", "vehicle_id"])
+    pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True))
+    sa = pq.read_table(out / "scenarios.parquet").to_pandas().drop(columns="wall_time_s")
+    sb = pq.read_table(ref / "scenarios.parquet").to_pandas().drop(columns="wall_time_s")
+    pd.testing.assert_frame_equal(sa, sb)
