@@ -16,8 +16,9 @@ How the work is cut and why
   FMU path and file mtime) and reuses the instance for every vehicle; the runner resets the
   model between cycles. Instances are never freed: fmpy's ``freeInstance`` unloads the shared
   library and re-instantiating afterwards crashes (FIELD-NOTES).
-* Tasks are submitted with ``retries=3``; a worker that dies mid-task has its tasks rescheduled
-  on the others, so no vehicle is lost. A scenario's partition is written atomically by the
+* Tasks are submitted with ``retries=3`` (re-run on an exception), and a worker that dies
+  mid-task has its tasks rescheduled on the others by the scheduler (up to
+  ``distributed.scheduler.allowed-failures`` deaths per task), so no vehicle is lost. A scenario's partition is written atomically by the
   driver (``store.write_partition``) only when all its chunks are back, after checking that it
   holds exactly vehicles x powertrains rows; a re-run skips scenarios whose partition exists.
 * Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` returns a status,
@@ -308,6 +309,8 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
             pending[sid] = len(chunks)
             results[sid] = []
             n_evals += expected[sid]
+            if not chunks:  # a scenario without vehicles is done: an empty partition
+                _write_scenario(out_dir, sid, [], 0)
             for k, chunk in enumerate(chunks):
                 task = ChunkTask(str(out_dir.resolve()), sid, chunk, rules[sid], fmu_pairs, runner)
                 fut = client.submit(evaluate_chunk, task, key=f"energy-{run_token}-{sid}-{k}",
@@ -348,9 +351,9 @@ def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_ro
     # Reconciliation: rows out == vehicles in x powertrains, each pair exactly once.
     if table.num_rows != expected_rows:
         raise AssertionError(f"energy {sid}: {table.num_rows} rows, expected {expected_rows}")
-    pairs = table.select(["vehicle_id", "powertrain"]).group_by(
-        ["vehicle_id", "powertrain"]).aggregate([])
-    if pairs.num_rows != expected_rows:
+    # (pandas, not an Arrow group_by: tables unpickled from workers have unaligned buffers,
+    # which Arrow's query engine warns about on every call)
+    if table.select(["vehicle_id", "powertrain"]).to_pandas().duplicated().any():
         raise AssertionError(f"energy {sid}: duplicated (vehicle, powertrain) rows")
     table = table.sort_by([("vehicle_id", "ascending"), ("powertrain", "ascending")])
     store.write_partition(out_dir, "energy", sid, table)

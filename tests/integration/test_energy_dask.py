@@ -153,6 +153,9 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
                                                     cav_share=0.0 if sid.endswith("p0") else 0.5))
         store.write_partition(tmp_path, "trajectories", sid, table)
         counts[sid] = len(set(table.column("vehicle_id").to_pylist()))
+    # a scenario without vehicles gets an empty partition (and no fleet rows)
+    empty = pa.schema([f for f in synthetic_traces(1).schema]).empty_table()
+    store.write_partition(tmp_path, "trajectories", "f1800-empty", empty)
     # warm-up ends at 130 s: the first vehicles of each scenario are excluded by rule 2
     _write_scenarios(tmp_path, [_scenario_row("f1800-p0", 1800.0, 0.0, warmup=130.0),
                                 _scenario_row("f1800-p50", 1800.0, 0.5, warmup=130.0)])
@@ -172,6 +175,8 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
     assert energy.status.str.contains("before warm-up end").any()
 
     assert len(fleet) == 2 * 3
+    assert store.has_partition(tmp_path, "energy", "f1800-empty")
+    assert (energy.scenario_id != "f1800-empty").all()
     on_disk = pq.read_table(tmp_path / "fleet.parquet").to_pandas()
     pd.testing.assert_frame_equal(on_disk, fleet)
     assert (fleet.n_vehicles == fleet.scenario_id.map(counts)).all()
@@ -181,6 +186,7 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
     assert mixed.savings_pct_all.notna().all() and mixed.cav_improvement_pct.notna().all()
 
     # A re-run finds every partition and evaluates nothing.
+    counts["f1800-empty"] = 0
     mtimes = {s: store.partition_path(tmp_path, "energy", s).stat().st_mtime_ns for s in counts}
     again = run_energy(wf, tmp_path, scheduler=addr, progress=False,
                        fmu_paths=_models(tmp_path), runner=TEST_RUNNER)

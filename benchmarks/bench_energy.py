@@ -1,0 +1,126 @@
+"""Energy-stage throughput: vehicle-powertrain evaluations per second on 1 and 2 workers.
+
+    python benchmarks/bench_energy.py                 # synthetic default-workflow trajectories
+    python benchmarks/bench_energy.py runs/default    # an existing traffic output folder
+    python benchmarks/bench_energy.py --vehicles 3000 --workers 1,2 --model roadload
+
+For each worker count a fresh ``LocalCluster`` (single-threaded worker processes) is started
+*before* the clock starts, so the time covers what a run costs on a warm cluster: planning,
+reading each chunk's trajectories, building cycles, loading the FMUs once per worker, running
+every cycle through every powertrain, writing the partitions and the fleet table. Trajectories
+are shared between runs by a symbolic link; energy output goes to a fresh folder each time.
+
+Synthetic input: one default-workflow road (3.65 km, 0.1 s steps) with Poisson arrivals at
+1800 veh/h, split into scenarios of ``--per-scenario`` vehicles (a 1 h scenario at
+2000 veh/h holds about 2000). Target (issue 5): >= 300 evaluations per second per worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import pyarrow as pa
+
+from pipeline import store
+from pipeline.config import load_workflow
+from pipeline.energy.stage import run_energy
+from pipeline.energy.synthetic import synthetic_scenario, write_road_load_model
+
+TARGET_PER_WORKER = 300.0
+
+
+def _synthetic_input(root: Path, n_vehicles: int, per_scenario: int) -> None:
+    rows, k = [], 0
+    while n_vehicles > 0:
+        n = min(per_scenario, n_vehicles)
+        sid = f"synthetic-{k}"
+        synthetic_scenario(root, sid, n, seed=100 + k, t0_s=0.0)
+        # warm-up end 0: every synthetic vehicle enters the control volume inside the window
+        rows.append(dict(scenario_id=sid, flow_vph=1800.0, penetration=0.3, seed=100 + k,
+                         cav_controller="mpc", duration_s=36000.0, warmup_end_s=0.0))
+        n_vehicles -= n
+        k += 1
+    store.write_table_atomic(pa.Table.from_pylist(rows), root / "scenarios.parquet")
+
+
+def _one_run(src: Path, workdir: Path, n_workers: int, wf, fmu_paths, runner) -> tuple[float, int]:
+    from dask.distributed import Client, LocalCluster
+
+    out = workdir / f"w{n_workers}"
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    (out / "trajectories").symlink_to((src / "trajectories").resolve())
+    if (src / "scenarios.parquet").exists():
+        shutil.copy(src / "scenarios.parquet", out / "scenarios.parquet")
+    with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        # Imports are a once-per-worker cost, not throughput: pay them before the clock.
+        client.run(importlib.import_module, "pipeline.energy.stage")
+        kw = {} if fmu_paths is None else {"fmu_paths": fmu_paths, "runner": runner}
+        t0 = time.perf_counter()
+        run_energy(wf, out, scheduler=cluster.scheduler_address, progress=True, **kw)
+        wall_s = time.perf_counter() - t0
+    rows = len(store.read_dataset(out, "energy", columns=["status"]))
+    return wall_s, rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out", nargs="?", type=Path, help="existing output folder with trajectories/")
+    ap.add_argument("--workflow", type=Path, default=None, help="workflow file (default: built-in defaults)")
+    ap.add_argument("--vehicles", type=int, default=1600, help="synthetic vehicles in total")
+    ap.add_argument("--per-scenario", type=int, default=800, help="synthetic vehicles per scenario")
+    ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    ap.add_argument("--model", choices=("fmu", "roadload"), default="fmu",
+                    help="powertrain FMUs, or the road-load test double (orchestration only)")
+    args = ap.parse_args()
+
+    wf = load_workflow(args.workflow)
+    workdir = Path(tempfile.mkdtemp(prefix="bench-energy-"))
+    try:
+        src = args.out
+        if src is None:
+            src = workdir / "input"
+            t0 = time.perf_counter()
+            _synthetic_input(src, args.vehicles, args.per_scenario)
+            print(f"synthetic input: {args.vehicles} vehicles in "
+                  f"{len(store.list_partitions(src, 'trajectories'))} scenario(s), "
+                  f"{time.perf_counter() - t0:.1f} s to generate")
+        fmu_paths, runner = None, None
+        if args.model == "roadload":
+            fmu_paths = {p: write_road_load_model(workdir / f"{p}.json", p)
+                         for p in wf.energy.powertrains}
+            runner = "pipeline.energy.synthetic:RoadLoadModel"
+        else:
+            from pipeline.fmus import ensure_built
+
+            ensure_built(Path(__file__).resolve().parents[1] / "fmus")  # not timed
+
+        print(f"model: {args.model}, powertrains: {','.join(wf.energy.powertrains)}, "
+              f"vehicles_per_task: {wf.energy.vehicles_per_task}, cores: {os.cpu_count()}")
+        rates = {}
+        for n in [int(w) for w in args.workers.split(",")]:
+            wall_s, rows = _one_run(src, workdir, n, wf, fmu_paths, runner)
+            rates[n] = rows / wall_s
+            vehicles = rows // len(wf.energy.powertrains)
+            print(f"workers={n}: {vehicles} vehicles, {rows} evaluations in {wall_s:.2f} s -> "
+                  f"{vehicles / wall_s:.0f} vehicles/s, {rates[n]:.0f} evaluations/s, "
+                  f"{rates[n] / n:.0f} evaluations/s/worker "
+                  f"({'meets' if rates[n] / n >= TARGET_PER_WORKER else 'BELOW'} the "
+                  f"{TARGET_PER_WORKER:.0f}/s/worker target)")
+        if 1 in rates:
+            for n, r in rates.items():
+                if n > 1:
+                    print(f"scaling efficiency 1 -> {n} workers: {r / (n * rates[1]):.0%}")
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
