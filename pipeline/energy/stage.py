@@ -165,6 +165,7 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                     bad = [k for k in ("distance_m", "energy_mj") if not math.isfinite(res[k])]
                     if bad:
                         row_status = f"failed: {powertrain} model returned non-finite {bad[0]}"
+                        res = _empty_result()  # a failed row carries no half-valid numbers
                 except Exception as exc:  # one vehicle's model failure must not stop the run
                     _drop_runner(task.runner, fmu_path)
                     row_status = f"failed: {powertrain} model error: {type(exc).__name__}: {exc}"

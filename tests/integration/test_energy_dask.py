@@ -144,6 +144,38 @@ def test_evaluate_chunk_gives_every_vehicle_a_row_and_a_status(tmp_path):
     assert (ok.distance_m > 2600).all() and (ok.fuel_l_per_100km[ok.powertrain == "cv"] > 0).all()
 
 
+class FlakyModel:
+    """Raises on the EV and returns NaN energy on the HEV: model failures, not data ones."""
+
+    def __init__(self, fmu_path):
+        self.name = Path(fmu_path).stem
+
+    def run_cycle(self, speed_mps, dt_s, warmup_s=0.0):
+        if self.name == "ev":
+            raise RuntimeError("doStep failed")
+        energy = float("nan") if self.name == "hev" else 1.0
+        return {"distance_m": 2650.0, "energy_mj": energy, "fuel_l": 0.03,
+                "fuel_soc_corrected_l": 0.03}
+
+
+def test_a_model_error_fails_only_its_rows(tmp_path):
+    wf = load_workflow(None)
+    store.write_partition(tmp_path, "trajectories", "s", synthetic_traces(3, seed=4))
+    models = _models(tmp_path)
+    task = ChunkTask(str(tmp_path), "s", ("veh000000", "veh000001", "veh000002"),
+                     CycleRules.from_workflow(wf),
+                     tuple((p, str(models[p])) for p in POWERTRAINS), f"{__name__}:FlakyModel")
+    out = evaluate_chunk(task).to_pandas().set_index(["vehicle_id", "powertrain"])
+    assert len(out) == 9
+    assert (out.xs("cv", level=1).status == "ok").all()
+    assert out.xs("cv", level=1).fuel_l_per_100km.iloc[0] == pytest.approx(0.03 / 2650.0 * 1e5)
+    assert out.xs("ev", level=1).status.eq(
+        "failed: ev model error: RuntimeError: doStep failed").all()
+    assert out.xs("hev", level=1).status.eq(
+        "failed: hev model returned non-finite energy_mj").all()
+    assert out.xs("hev", level=1).fuel_l.isna().all()
+
+
 def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster, tmp_path):
     addr, _ = cluster
     wf = load_workflow(None, ["energy.vehicles_per_task=8"])
