@@ -282,10 +282,43 @@ def _cross_checks(wf: Workflow, where: str) -> None:
     n = wf.normalisation
     if n.speed_min_mps >= n.speed_max_mps:
         raise ConfigError(f"{where}: 'normalisation.speed_min_mps' must be < speed_max_mps")
-    if "mpc" in wf.study.cav_controllers and wf.mpc:
-        from pipeline.control.mpc import settings_from_dict
+    if wf.mpc:
+        mpc_settings(wf)  # raises ConfigError naming the bad [mpc] key
 
-        try:
-            settings_from_dict(wf.mpc)
-        except (TypeError, ValueError) as e:
-            raise ConfigError(f"{where}: [mpc]: {e}") from None
+
+def mpc_settings(wf: Workflow):
+    """``MPCSettings`` from the workflow's ``[mpc]`` table.
+
+    Top-level keys set ``MPCSettings`` fields; the sub-tables ``[mpc.anticipative]``,
+    ``[mpc.connected]`` and ``[mpc.osqp]`` override single fields of the per-mode parameters
+    (METHOD 3.6) and of the solver options, keeping the defaults for the rest.
+    """
+    from pipeline.control import mpc
+
+    base = mpc.MPCSettings()
+    where = wf.source
+    subs = {"anticipative": base.anticipative, "connected": base.connected, "osqp": base.osqp}
+    top = {f.name for f in dataclasses.fields(mpc.MPCSettings)} - set(subs) - {"naive_rebuild"}
+    kwargs: dict[str, Any] = {}
+    for key, value in wf.mpc.items():
+        if key in subs:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}: [mpc.{key}] must be a table")
+            allowed = {f.name for f in dataclasses.fields(type(subs[key]))}
+            bad = sorted(set(value) - allowed)
+            if bad:
+                raise ConfigError(f"{where}: unknown key 'mpc.{key}.{bad[0]}'; allowed: "
+                                  f"{', '.join(sorted(allowed))}")
+            try:
+                kwargs[key] = dataclasses.replace(subs[key], **value)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"{where}: [mpc.{key}]: {e}") from None
+        elif key in top:
+            kwargs[key] = tuple(value) if isinstance(value, list) else value
+        else:
+            raise ConfigError(f"{where}: unknown key 'mpc.{key}'; allowed: "
+                              f"{', '.join(sorted(top | set(subs)))}")
+    try:
+        return dataclasses.replace(base, **kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: [mpc]: {e}") from None

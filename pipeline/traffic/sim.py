@@ -80,10 +80,11 @@ def _make_controllers(wf: Workflow, sc: scn.Scenario, rng: np.random.Generator):
     """Factory of per-vehicle MPC controllers plus the V2V channel, or (None, None)."""
     if sc.cav_controller != "mpc" or sc.penetration == 0.0:
         return None, None
+    from pipeline.config import mpc_settings
     from pipeline.control.comm import PlanChannel
-    from pipeline.control.mpc import make_mpc, settings_from_dict
+    from pipeline.control.mpc import make_mpc
 
-    settings = settings_from_dict(wf.mpc)
+    settings = mpc_settings(wf)
     channel = PlanChannel(rng)
     return (lambda vid: make_mpc(settings, vid)), channel
 
