@@ -44,6 +44,7 @@ import importlib
 import math
 import os
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass
@@ -83,8 +84,8 @@ class ChunkTask:
 
 # ---- worker side -------------------------------------------------------------------------
 
-# Per-process cache of loaded models: (runner, fmu path, mtime_ns) -> instance.
-_RUNNERS: dict[tuple[str, str, int], Any] = {}
+# Per-process cache of loaded models: (runner, fmu path, mtime_ns, thread) -> instance.
+_RUNNERS: dict[tuple[str, str, int, int], Any] = {}
 
 
 def _load_factory(spec: str):
@@ -93,8 +94,10 @@ def _load_factory(spec: str):
 
 
 def _get_runner(spec: str, fmu_path: str):
-    # mtime in the key: a rebuilt FMU must not be served by the instance of the old one.
-    key = (spec, fmu_path, os.stat(fmu_path).st_mtime_ns)
+    # mtime in the key: a rebuilt FMU must not be served by the instance of the old one. The
+    # thread id: an FMU instance is not thread-safe, and a worker of an external cluster may
+    # run several threads (ours run one, so this is still one instance per process).
+    key = (spec, fmu_path, os.stat(fmu_path).st_mtime_ns, threading.get_ident())
     inst = _RUNNERS.get(key)
     if inst is None:
         inst = _RUNNERS[key] = _load_factory(spec)(fmu_path)
@@ -103,7 +106,8 @@ def _get_runner(spec: str, fmu_path: str):
 
 def _drop_runner(spec: str, fmu_path: str) -> None:
     """Forget an instance after a model error (without freeing it, see the module docs)."""
-    for key in [k for k in _RUNNERS if k[0] == spec and k[1] == fmu_path]:
+    me = threading.get_ident()
+    for key in [k for k in _RUNNERS if k[0] == spec and k[1] == fmu_path and k[3] == me]:
         del _RUNNERS[key]
 
 
