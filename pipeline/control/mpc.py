@@ -68,6 +68,7 @@ try:
 except ImportError:  # pragma: no cover - older/newer wrapper layouts
     _STATUS_NAMES = {1: "solved", 2: "solved_inaccurate", 7: "max_iter_reached"}
 _STATUS_NAMES[-10] = "non_finite"
+_STATUS_NAMES[-11] = "forced_failure"  # tests force the failure path
 
 
 def _require(ok: bool, where: str, message: str) -> None:
@@ -142,13 +143,13 @@ class OSQPOptions:
     """OSQP settings used for every MPC solve (see the benchmark notes for why these values)."""
 
     eps_abs: float = 1e-3
-    eps_rel: float = 1e-3
-    max_iter: int = 400
+    eps_rel: float = 1e-4
+    max_iter: int = 150  # phase 1 (hard QP); typically converges in ~25
     polishing: bool = False
     adaptive_rho: bool = True
     adaptive_rho_interval: int = 25  # fixed, for determinism (0 = OSQP's timing-based default)
     check_termination: int = 5
-    rho: float = 0.1
+    rho: float = 0.03
     sigma: float = 1e-6
     alpha: float = 1.6
     scaling: int = 10
@@ -157,6 +158,8 @@ class OSQPOptions:
     warm_start: str = "shifted"
     # Phase 2 (soft QP, slacks active) is rare and slow to converge (module doc): more iterations.
     soft_max_iter: int = 4000
+    # A "solved_inaccurate" soft QP is used only if its primal residual (m, m/s) is below this.
+    inaccurate_max_residual: float = 0.05
 
     def __post_init__(self) -> None:
         w = "OSQPOptions"
@@ -224,6 +227,10 @@ class MPCSettings:
     # Safety check / emergency law (see MPCController.step): assumed PV braking and margin.
     leader_brake_mps2: float = 7.0
     emergency_margin_m: float = 1.0
+    # Standstill hold (see MPCController.step): both stopped and the gap within d_m + extra.
+    standstill_speed_mps: float = 0.1
+    standstill_gap_extra_m: float = 1.0
+    standstill_hold_accel_mps2: float = -1.0
     slack_active_tol: float = 1e-2  # a slack above this (m or m/s) counts as active
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
     # Benchmark reference only: set up a brand-new OSQP problem at every step.
@@ -314,6 +321,13 @@ def predict_constant_accel(s0_m: float, v0_mps: float, a0_mps2: float, times_s: 
     v_sat = v0_mps + a0_mps2 * tau
     s = s0_m + v0_mps * tau + 0.5 * a0_mps2 * tau * tau + v_sat * (times_s - tau)
     return s, v_sat
+
+
+def _braking_floor(s0_m: float, v0_mps: float, brake_mps2: float, times_s: np.ndarray) -> np.ndarray:
+    """Position of a vehicle braking at ``brake_mps2`` from (s0, v0) until it stops."""
+    v = max(v0_mps, 0.0)
+    tau = np.minimum(times_s, v / brake_mps2)
+    return s0_m + v * tau - 0.5 * brake_mps2 * tau * tau
 
 
 def powertrain_max_accel(speed_mps: float, settings: MPCSettings) -> float:
@@ -465,13 +479,14 @@ class _OSQPHandle:
         else:
             self.solver.warm_start(x=x, y=y)
 
-    def solve(self) -> tuple[int, int, np.ndarray, np.ndarray]:
+    def solve(self) -> tuple[int, int, float, np.ndarray, np.ndarray]:
+        """(status_val, iterations, primal residual, x, y)."""
         if self.fast is not None:
             self.fast.solve()
             info, sol = self.fast.info, self.fast.solution
-            return info.status_val, info.iter, sol.x, sol.y
+            return info.status_val, info.iter, info.prim_res, sol.x, sol.y
         res = self.solver.solve(raise_error=False)
-        return res.info.status_val, res.info.iter, res.x, res.y
+        return res.info.status_val, res.info.iter, res.info.prim_res, res.x, res.y
 
 
 class _ModeWorkspace:
@@ -549,11 +564,12 @@ class _ModeWorkspace:
         hard.update(self.q_dev[:nv], self.l_dev[:nc], self.u_dev[:nc])
         if warm is not None:
             hard.warm_start(warm[:nv], self.y_hard)
-        status, iters, x, y = hard.solve()
+        status, iters, _, x, y = hard.solve()
         if force_fail:
-            status = -10
-        if ((status == _STATUS_SOLVED or status == _STATUS_SOLVED_INACCURATE)
-                and np.abs(y[qp.rVMIN.start:]).max() < qp.params.slack_weight):
+            status = -11
+        # Only a fully converged hard QP is taken: "solved_inaccurate" here typically means an
+        # infeasible hard QP that ran out of iterations before OSQP could certify it.
+        if status == _STATUS_SOLVED and np.abs(y[qp.rVMIN.start:]).max() < qp.params.slack_weight:
             z = np.zeros(qp.n_var)
             np.multiply(self.e_hard, v0, out=z[:nv])
             z[:nv] += x
@@ -571,9 +587,10 @@ class _ModeWorkspace:
         soft.update(self.q_dev, self.l_dev, self.u_dev)
         if warm is not None:
             soft.warm_start(warm, self.y_soft)
-        status2, iters2, x, y = soft.solve()
+        status2, iters2, prim_res, x, y = soft.solve()
         iters += iters2
-        if status2 == _STATUS_SOLVED or status2 == _STATUS_SOLVED_INACCURATE:
+        if status2 == _STATUS_SOLVED or (status2 == _STATUS_SOLVED_INACCURATE
+                                         and prim_res <= self.options.inaccurate_max_residual):
             z = x + v0 * qp.e
             if np.isfinite(z).all():
                 self.x_prev = z
@@ -731,6 +748,16 @@ class MPCController:
         n = qp.n_stages
         status_val, iters, z = -10, 0, None
         reason = ""
+        if (leader is not None and v0 < s.standstill_speed_mps and leader.speed_mps < s.standstill_speed_mps
+                and leader.accel_mps2 <= 0.0
+                and leader.rear_position_m - ego.position_m < p.distance_min_m + s.standstill_gap_extra_m):
+            # Standstill hold: stopped at (or inside) d_m behind a stopped PV the gap constraint
+            # can only be met by reversing, so the hard QP is infeasible and the soft one takes
+            # ~1000 iterations to say "stay". Hold the brakes until the PV moves off.
+            accel = s.standstill_hold_accel_mps2
+            solve_us = (time.perf_counter_ns() - t0) / 1000.0
+            return ControlOutput(accel, "standstill_hold", solve_us, 0, False, mode,
+                                 self._fallback_plan(time_s, ego, accel))
         try:
             if not (math.isfinite(v0) and math.isfinite(a0) and math.isfinite(ego.position_m)
                     and math.isfinite(v_max)):
@@ -759,8 +786,16 @@ class MPCController:
                 ref = p.time_headway_s * v0 + v_max * qp.times_s[1:]
                 u[qp.rSAFE] = OSQP_INFTY
             else:
-                # Chance-constrained gap (3.5): s <= s_r_mean - margin - d_m.
-                np.subtract(s_r[1:], qp.margin_m[1:] + p.distance_min_m, out=u[qp.rSAFE])
+                # Chance-constrained gap (3.5): s <= s_alpha - d_m, s_alpha = s_r_mean - margin,
+                # but never behind where the PV would be if it braked at leader_brake_mps2 now:
+                # the Gaussian of 3.5 ignores that a PV cannot reverse, so behind a stopped PV
+                # the margin would demand a backwards move (an infeasible QP at every standstill).
+                s_alpha = s_r[1:] - qp.margin_m[1:]
+                s_low = _braking_floor(leader.rear_position_m - ego.position_m, leader.speed_mps,
+                                       s.leader_brake_mps2, qp.times_s[1:])
+                np.minimum(s_low, s_r[1:], out=s_low)
+                np.maximum(s_alpha, s_low, out=s_alpha)
+                np.subtract(s_alpha, p.distance_min_m, out=u[qp.rSAFE])
                 ref = s_r[1:] - p.distance_ref_m
             # Gap cost (3.2): linear term of q_d (s + T_H v - ref)^2.
             np.multiply(ref, -2 * p.gap_weight, out=q[qp.iS])
