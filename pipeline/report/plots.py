@@ -18,7 +18,14 @@ DRIVER_COLOURS = {"human": "tab:blue", "cav": "tab:red"}
 
 
 def _window(out_dir: Path, scenario_id: str) -> tuple[float, float]:
-    sc = pd.read_parquet(Path(out_dir) / "scenarios" / f"{scenario_id}.parquet")
+    path = Path(out_dir) / "scenarios" / f"{scenario_id}.parquet"
+    if path.exists():
+        sc = pd.read_parquet(path)
+    else:  # the per-scenario files may have been cleaned up; the combined table remains
+        sc = pd.read_parquet(Path(out_dir) / "scenarios.parquet")
+        sc = sc[sc["scenario_id"] == scenario_id]
+        if sc.empty:
+            raise KeyError(f"{out_dir}: scenario {scenario_id!r} is not in scenarios.parquet")
     t0 = float(sc["warmup_end_s"].iloc[0])
     return t0, t0 + float(sc["duration_s"].iloc[0])
 
