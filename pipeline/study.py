@@ -1,0 +1,176 @@
+"""The whole study: traffic (with travel-time normalisation), energy, report; resumable.
+
+Travel-time normalisation (METHOD section 5): smoother traffic is also faster, which would mix a
+kinetic-energy effect into the savings. For every (flow, penetration > 0, seed, controller) the
+CAVs' desired (maximum) speed is tuned until the fleet's mean control-volume travel time is
+within ``normalisation.tolerance`` of the all-human run at the same flow and seed.
+
+Search. Travel time through a fixed distance scales roughly like 1 / speed, so the first step
+from the default speed v0 with relative travel-time change c0 is ``v1 = v0 (1 + c0)``; later
+steps are secant steps on (speed, change) and bisection once the root is bracketed, all clipped
+to ``[speed_min_mps, speed_max_mps]``. Each iteration runs every unconverged scenario of the
+grid as one parallel batch. Every trial run is kept in ``DIR/normalisation/`` (its own
+trajectories and scenario rows), so an interrupted search resumes from the trials already run;
+the accepted trial of each grid point is then copied into the main dataset under its grid
+scenario id. A grid point whose search does not reach the tolerance keeps its best trial and is
+marked ``converged = False`` with the reason, which the report shows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline import store
+from pipeline.config import Workflow
+from pipeline.traffic import stage as traffic_stage
+from pipeline.traffic.scenario import Scenario, scenarios_of
+
+NORMALISATION_SCHEMA = pa.schema([
+    ("scenario_id", pa.string()), ("flow_vph", pa.float64()), ("penetration", pa.float64()),
+    ("seed", pa.int64()), ("cav_controller", pa.string()), ("cav_max_speed_mps", pa.float64()),
+    ("reference_travel_time_s", pa.float64()), ("mean_travel_time_s", pa.float64()),
+    ("travel_time_change", pa.float64()), ("iterations", pa.int64()), ("converged", pa.bool_()),
+    ("note", pa.string()),
+])
+
+
+@dataclasses.dataclass(frozen=True)
+class Trial(Scenario):
+    """A normalisation trial: a grid scenario at a candidate CAV speed (speed in the id)."""
+
+    @property
+    def scenario_id(self) -> str:
+        return f"{super().scenario_id}_v{self.cav_max_speed_mps:.3f}"
+
+
+def _next_speed(history: list[tuple[float, float]], lo: float, hi: float) -> float:
+    """Next candidate speed from (speed, travel-time change) pairs; see module docstring."""
+    v, c = history[-1]
+    below = [(vi, ci) for vi, ci in history if ci < 0]  # too fast
+    above = [(vi, ci) for vi, ci in history if ci > 0]  # too slow
+    if below and above:
+        # Bracketed: interpolate between the closest pair on each side (regula falsi),
+        # guarded to stay strictly inside the bracket.
+        v_a, c_a = min(above, key=lambda p: p[1])
+        v_b, c_b = max(below, key=lambda p: p[1])
+        nxt = v_a + c_a * (v_b - v_a) / (c_a - c_b)
+        lo_b, hi_b = sorted((v_a, v_b))
+        span = hi_b - lo_b
+        nxt = min(max(nxt, lo_b + 0.1 * span), hi_b - 0.1 * span)
+    elif len(history) >= 2 and history[-1][0] != history[-2][0] and history[-1][1] != history[-2][1]:
+        (v0, c0), (v1, c1) = history[-2], history[-1]
+        nxt = v1 - c1 * (v1 - v0) / (c1 - c0)
+    else:
+        nxt = v * (1.0 + c)
+    return float(min(max(nxt, lo), hi))
+
+
+def _copy_accepted(search_dir: Path, out_dir: Path, trial: Trial, grid_id: str) -> None:
+    """Put an accepted trial into the main dataset under its grid id (trajectory files carry
+    no scenario id column, so the partition file is copied as is)."""
+    src = store.partition_path(search_dir, "trajectories", trial.scenario_id)
+    dst = store.partition_path(out_dir, "trajectories", grid_id)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.copy.tmp")
+    shutil.copyfile(src, tmp)
+    tmp.replace(dst)
+    row = pq.read_table(traffic_stage._scenario_row_path(search_dir, trial.scenario_id))
+    row = row.set_column(0, "scenario_id", pa.array([grid_id]))
+    store.write_table_atomic(row, traffic_stage._scenario_row_path(out_dir, grid_id))
+
+
+def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = None,
+                           progress: bool = True) -> pd.DataFrame:
+    """Run the traffic grid with tuned CAV speeds; returns the normalisation table."""
+    out_dir = Path(out_dir)
+    n = wf.normalisation
+    grid = scenarios_of(wf)
+    refs = [sc for sc in grid if sc.penetration == 0.0]
+    cav = [sc for sc in grid if sc.penetration > 0.0]
+    ref_table = traffic_stage.run_traffic(wf, out_dir, workers, scenarios=refs, progress=progress)
+    t_ref = {(r.flow_vph, r.seed): r.mean_travel_time_s for r in ref_table.itertuples()}
+    search_dir = out_dir / "normalisation"
+    history: dict[str, list[tuple[float, float]]] = {sc.scenario_id: [] for sc in cav}
+    trials: dict[str, list[Trial]] = {sc.scenario_id: [] for sc in cav}
+    speed = {sc.scenario_id: sc.cav_max_speed_mps for sc in cav}
+    # Always replay the search: trials already run are read back from search_dir (so a resumed
+    # study repeats the same deterministic sequence of speeds without re-simulating).
+    active = list(cav)
+    for it in range(n.max_iterations):
+        if not active:
+            break
+        batch = {sc.scenario_id: Trial(**{**dataclasses.asdict(sc),
+                                           "cav_max_speed_mps": round(speed[sc.scenario_id], 3)})
+                 for sc in active}
+        if progress:
+            print(f"normalisation: iteration {it + 1}/{n.max_iterations}, "
+                  f"{len(batch)} scenario(s)", file=sys.stderr, flush=True)
+        table = traffic_stage.run_traffic(wf, search_dir, workers, scenarios=list(batch.values()),
+                                          progress=progress).set_index("scenario_id")
+        still = []
+        for sc in active:
+            sid = sc.scenario_id
+            tr = batch[sid]
+            change = table.loc[tr.scenario_id, "mean_travel_time_s"] / t_ref[(sc.flow_vph, sc.seed)] - 1
+            history[sid].append((tr.cav_max_speed_mps, float(change)))
+            trials[sid].append(tr)
+            if abs(change) <= n.tolerance:
+                continue
+            nxt = _next_speed(history[sid], n.speed_min_mps, n.speed_max_mps)
+            if any(abs(nxt - v) < 1e-3 for v, _ in history[sid]):
+                continue  # pinned at a bound or no progress possible: stop searching
+            speed[sid] = nxt
+            still.append(sc)
+        active = still
+
+    rows = []
+    for sc in cav:
+        sid = sc.scenario_id
+        k = min(range(len(history[sid])), key=lambda i: abs(history[sid][i][1]))
+        best_v, best_c = history[sid][k]
+        ok = abs(best_c) <= n.tolerance
+        note = "" if ok else (
+            f"closest {best_c:+.1%} after {len(history[sid])} trial(s); "
+            + ("speed bound reached" if best_v in (n.speed_min_mps, n.speed_max_mps)
+               or any(v in (n.speed_min_mps, n.speed_max_mps) for v, _ in history[sid])
+               else "iteration limit reached or travel time insensitive to CAV speed"))
+        _copy_accepted(search_dir, out_dir, trials[sid][k], sid)
+        t_ref_s = t_ref[(sc.flow_vph, sc.seed)]
+        rows.append({"scenario_id": sid, "flow_vph": sc.flow_vph, "penetration": sc.penetration,
+                     "seed": sc.seed, "cav_controller": sc.cav_controller,
+                     "cav_max_speed_mps": best_v, "reference_travel_time_s": t_ref_s,
+                     "mean_travel_time_s": t_ref_s * (1 + best_c), "travel_time_change": best_c,
+                     "iterations": len(history[sid]), "converged": ok, "note": note})
+    for r in refs:
+        t = t_ref[(r.flow_vph, r.seed)]
+        rows.append({"scenario_id": r.scenario_id, "flow_vph": r.flow_vph,
+                     "penetration": 0.0, "seed": r.seed, "cav_controller": r.cav_controller,
+                     "cav_max_speed_mps": r.cav_max_speed_mps, "reference_travel_time_s": t,
+                     "mean_travel_time_s": t, "travel_time_change": 0.0, "iterations": 0,
+                     "converged": True, "note": "reference"})
+    table = pa.Table.from_pylist(rows, schema=NORMALISATION_SCHEMA)
+    store.write_table_atomic(table, out_dir / "normalisation.parquet")
+    traffic_stage.collect_scenarios(out_dir)
+    return table.to_pandas()
+
+
+def run_study(wf: Workflow, out_dir: Path, scheduler: str | None = None,
+              workers: int | None = None, progress: bool = True) -> Path:
+    """Traffic (normalised if enabled), energy and report; returns the report index path."""
+    from pipeline.energy.stage import run_energy
+    from pipeline.report.report import write_report
+
+    out_dir = Path(out_dir)
+    if wf.normalisation.enabled:
+        normalise_travel_times(wf, out_dir, workers, progress)
+    else:
+        traffic_stage.run_traffic(wf, out_dir, workers, progress=progress)
+    run_energy(wf, out_dir, scheduler=scheduler, workers=workers, progress=progress)
+    return write_report(out_dir)
