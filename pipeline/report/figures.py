@@ -24,6 +24,10 @@ POWERTRAIN_LABELS = {"cv": "CV (gasoline)", "ev": "EV (battery-electric)",
                      "hev": "HEV (power-split)"}
 
 
+def _label(ctrl: str) -> str:
+    return "all-human" if ctrl == "none" else ctrl.upper()
+
+
 def flow_colours(flows) -> dict[float, tuple]:
     flows = sorted(flows)
     cmap = plt.get_cmap("viridis_r")
@@ -83,7 +87,7 @@ def per_flow_lines(summary: pd.DataFrame, value: str, ylabel: str, title: str, p
                     ax.plot(100 * bad["penetration"], bad[f"{value}_mean"], "x", color="k",
                             ms=9, mew=2)
         ax.set_xlabel("CAV penetration (%)")
-        ax.set_title(f"{title} — CAVs: {ctrl.upper()}")
+        ax.set_title(f"{title} — CAVs: {_label(ctrl)}")
         ax.grid(alpha=0.3)
     if flagged_any:
         axes[0][0].plot([], [], "x", color="k", ms=9, mew=2, label="not normalised")
@@ -111,7 +115,7 @@ def energy_figure(summary: pd.DataFrame, controller: str, powertrains: list[str]
                             f"{flow:g} veh/h")
             _line_with_band(axes[1][j], x, g["savings_pct_all_mean"],
                             g["savings_pct_all_ci"], colours[flow], f"{flow:g} veh/h")
-        axes[0][j].set_title(f"{POWERTRAIN_LABELS.get(pt, pt)} — CAVs: {controller.upper()}")
+        axes[0][j].set_title(f"{POWERTRAIN_LABELS.get(pt, pt)} — CAVs: {_label(controller)}")
         axes[0][j].set_ylabel(f"fleet energy use ({unit})")
         axes[1][j].set_ylabel("fleet savings vs 0 % CAVs (%)")
         axes[1][j].axhline(0, color="0.4", lw=0.8)
@@ -197,7 +201,7 @@ def controller_comparison(summary: pd.DataFrame, flow: float, powertrains: list[
                 "penetration")
             if len(g):
                 _line_with_band(ax, 100 * g["penetration"], g["savings_pct_all_mean"],
-                                g["savings_pct_all_ci"], colour[c], c.upper())
+                                g["savings_pct_all_ci"], colour[c], _label(c))
         ax.axhline(0, color="0.4", lw=0.8)
         ax.set_title(f"{POWERTRAIN_LABELS.get(pt, pt)} at {flow:g} veh/h")
         ax.set_xlabel("CAV penetration (%)")
@@ -211,7 +215,7 @@ def controller_comparison(summary: pd.DataFrame, flow: float, powertrains: list[
             g = tt[tt["controller"] == c].sort_values("penetration")
             if len(g):
                 _line_with_band(ax, 100 * g["penetration"], g["travel_time_change_pct_mean"],
-                                g["travel_time_change_pct_ci"], colour[c], c.upper())
+                                g["travel_time_change_pct_ci"], colour[c], _label(c))
         ax.axhline(0, color="0.4", lw=0.8)
         ax.set_title(f"travel time at {flow:g} veh/h")
         ax.set_xlabel("CAV penetration (%)")

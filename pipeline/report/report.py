@@ -151,6 +151,10 @@ def attach_normalisation(scen: pd.DataFrame, norm: pd.DataFrame | None,
     return s.reset_index(drop=True)
 
 
+def controller_label(ctrl: str) -> str:
+    return "all-human" if ctrl == "none" else ctrl.upper()
+
+
 def controller_order(controllers) -> list[str]:
     cs = [c for c in dict.fromkeys(controllers) if c != "none"]
     return sorted(cs, key=lambda c: (CONTROLLER_ORDER.index(c) if c in CONTROLLER_ORDER
@@ -418,7 +422,7 @@ def write_report(out_dir: Path) -> Path:
                 "seed")
             if len(g):
                 ids = list(g["scenario_id"]) if all_seeds else [g["scenario_id"].iloc[0]]
-                out.append((f"{100 * p:g} % CAVs, {top_flow:g} veh/h, {ctrl.upper()}", ids))
+                out.append((f"{100 * p:g} % CAVs, {top_flow:g} veh/h, {controller_label(ctrl)}", ids))
         return out
 
     if traffic_ok:
@@ -447,7 +451,7 @@ def write_report(out_dir: Path) -> Path:
                 p = figures.driver_histograms(panels, "space_headway_m",
                                               "mean space headway (m)",
                                               rep / f"fig3_headways{sfx}.png", ncols=2)
-                idx.figure(p, f"Figure 3: space headways ({ctrl.upper()})",
+                idx.figure(p, f"Figure 3: space headways ({controller_label(ctrl)})",
                            f"Per-vehicle mean space headway (front to front, m) in the control "
                            f"volume at {top_flow:g} veh/h, human (blue) vs CAV (red), pooled "
                            "over seeds; penetrations nearest to 0/30/70/100 %.")
@@ -455,7 +459,7 @@ def write_report(out_dir: Path) -> Path:
             def fig7(ctrl=ctrl, sfx=sfx):
                 ids = [(t, i[0]) for t, i in picks(ctrl, False)]
                 p = figures.time_space_panels(out_dir, ids, rep / f"fig7_time_space{sfx}.png")
-                idx.figure(p, f"Figure 7: time-space density ({ctrl.upper()})",
+                idx.figure(p, f"Figure 7: time-space density ({controller_label(ctrl)})",
                            f"Cell density (veh/km; {road.get('cell_length_m', '?'):g} m x "
                            f"{road.get('cell_time_s', '?'):g} s cells) over time and position "
                            f"at {top_flow:g} veh/h, lowest seed; dark bands sloping down are "
@@ -465,7 +469,7 @@ def write_report(out_dir: Path) -> Path:
             def fig8(ctrl=ctrl, sfx=sfx):
                 ids = [(t, i[0]) for t, i in picks(ctrl, False)]
                 p = figures.speed_panels(out_dir, ids, rep / f"fig8_speeds{sfx}.png")
-                idx.figure(p, f"Figure 8: vehicle speeds ({ctrl.upper()})",
+                idx.figure(p, f"Figure 8: vehicle speeds ({controller_label(ctrl)})",
                            f"Speed (m/s) of every vehicle in the control volume over time at "
                            f"{top_flow:g} veh/h (thin lines: human blue, CAV red; at most 400 "
                            "vehicles drawn) with the fleet mean (black), lowest seed.")
@@ -485,7 +489,7 @@ def write_report(out_dir: Path) -> Path:
             def fig4(ctrl=ctrl, sfx=sfx):
                 p = figures.energy_figure(f_sum, ctrl, powertrains, use,
                                           rep / f"fig4_fleet_energy{sfx}.png")
-                idx.figure(p, f"Figure 4: fleet energy use and savings ({ctrl.upper()})",
+                idx.figure(p, f"Figure 4: fleet energy use and savings ({controller_label(ctrl)})",
                            "Top: fleet energy use (distance-weighted over every vehicle; fuel "
                            "L/100 km for CV and HEV, SOC-corrected, electricity kWh/100 km for "
                            "the EV). Bottom: fleet energy savings vs the 0 % fleet at the same "
@@ -540,7 +544,7 @@ def write_report(out_dir: Path) -> Path:
                                                   "(L/100 km; EV kWh/100 km)",
                                                   rep / f"fig5_fuel_economy{sfx}.png",
                                                   ncols=len(powertrains))
-                    idx.figure(p, f"Figure 5: per-vehicle fuel economy ({ctrl.upper()})",
+                    idx.figure(p, f"Figure 5: per-vehicle fuel economy ({controller_label(ctrl)})",
                                f"Per-vehicle energy use at {top_flow:g} veh/h by driver type "
                                "(human blue, CAV red), pooled over seeds; columns: powertrain "
                                "(CV/HEV SOC-corrected fuel L/100 km, EV kWh/100 km), rows: "
