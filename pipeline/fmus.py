@@ -1,0 +1,343 @@
+"""Build the powertrain FMUs (CV, EV, HEV) from ``vehicle_models/`` with the system C compiler.
+
+Each FMU is an FMI 3.0 co-simulation FMU made of
+``modelDescription.xml`` (written from the variable table the compiled library reports, so the XML
+cannot disagree with the binary), ``binaries/x86_64-linux/<id>.so`` and ``sources/`` with a
+``buildDescription.xml`` so any importer can rebuild it. A hash of every input (sources,
+parameters, FMI headers, this builder) is stored in the FMU under ``extra/``; :func:`ensure_built`
+rebuilds only when it changed.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import io
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import tomllib
+import uuid
+import zipfile
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import fmpy
+
+MODELS = ("cv", "ev", "hev")
+REPO_ROOT = Path(__file__).resolve().parents[1]
+MODELS_DIR = REPO_ROOT / "vehicle_models"
+GLUE_DIR = MODELS_DIR / "fmi"
+FMI_HEADERS_DIR = Path(fmpy.__file__).parent / "c-code"
+FMI_HEADERS = ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h")
+GLUE_FILES = ("fmi3_glue.c", "vehicle_model.h", "components.h")
+MODEL_FILES = ("model.c", "model.h", "parameters.toml")
+PLATFORM = "x86_64-linux"
+HASH_MEMBER = "extra/org.cav-energy-pipeline/build_hash.txt"
+CFLAGS = ("-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall", "-Wextra", "-Wno-unused-parameter")
+
+# Units used by the models: FMI base-unit exponents and factor (value_SI = factor * value).
+UNITS: dict[str, tuple[dict[str, int], float]] = {
+    "s": ({"s": 1}, 1.0),
+    "m": ({"m": 1}, 1.0),
+    "m2": ({"m": 2}, 1.0),
+    "kg": ({"kg": 1}, 1.0),
+    "m/s": ({"m": 1, "s": -1}, 1.0),
+    "m/s2": ({"m": 1, "s": -2}, 1.0),
+    "kg/m3": ({"kg": 1, "m": -3}, 1.0),
+    "kg.m2": ({"kg": 1, "m": 2}, 1.0),
+    "N.m": ({"kg": 1, "m": 2, "s": -2}, 1.0),
+    "W": ({"kg": 1, "m": 2, "s": -3}, 1.0),
+    "J": ({"kg": 1, "m": 2, "s": -2}, 1.0),
+    "kWh": ({"kg": 1, "m": 2, "s": -2}, 3.6e6),
+    "L": ({"m": 3}, 1e-3),
+    "L/s": ({"m": 3, "s": -1}, 1e-3),
+    "kg/L": ({"kg": 1, "m": -3}, 1e3),
+    "MJ/kg": ({"m": 2, "s": -2}, 1e6),
+    "bar": ({"kg": 1, "m": -1, "s": -2}, 1e5),
+    "rad/s": ({"rad": 1, "s": -1}, 1.0),
+    "rpm": ({"rad": 1, "s": -1}, 0.10471975511965977),
+    "V": ({"kg": 1, "m": 2, "s": -3, "A": -1}, 1.0),
+    "Ohm": ({"kg": 1, "m": 2, "s": -3, "A": -2}, 1.0),
+    "A.h": ({"A": 1, "s": 1}, 3600.0),
+}
+
+
+class FmuBuildError(RuntimeError):
+    """The C compiler or the packaging step failed."""
+
+
+# ----------------------------------------------------------------------------- inputs and hash
+
+
+def _model_dir(name: str) -> Path:
+    if name not in MODELS:
+        raise ValueError(f"unknown powertrain {name!r}; expected one of {MODELS}")
+    return MODELS_DIR / name
+
+
+def _input_files(name: str) -> list[Path]:
+    return ([GLUE_DIR / f for f in GLUE_FILES] + [_model_dir(name) / f for f in MODEL_FILES]
+            + [FMI_HEADERS_DIR / f for f in FMI_HEADERS] + [Path(__file__).resolve()])
+
+
+def source_hash(name: str) -> str:
+    """SHA-256 over every input of one FMU's build (sources, parameters, headers, this builder)."""
+    h = hashlib.sha256()
+    for f in _input_files(name):
+        h.update(f.name.encode())
+        h.update(b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def load_parameters(name: str) -> dict:
+    """Read ``vehicle_models/<name>/parameters.toml`` and check its shape.
+
+    Returns the parsed TOML; raises ``ValueError`` naming the file and key on a malformed entry.
+    """
+    path = _model_dir(name) / "parameters.toml"
+    with open(path, "rb") as f:
+        data = tomllib.load(f)
+    params = data.get("parameters", {})
+    if not params:
+        raise ValueError(f"{path}: no [parameters] table")
+    for key, entry in params.items():
+        if not key.isidentifier():
+            raise ValueError(f"{path}: parameter name {key!r} is not a C identifier")
+        if not isinstance(entry, dict) or "value" not in entry:
+            raise ValueError(f"{path}: parameters.{key} needs a value = ... field")
+        unit = entry.get("unit", "1")
+        if unit != "1" and unit not in UNITS:
+            raise ValueError(f"{path}: parameters.{key}: unit {unit!r} not in pipeline.fmus.UNITS")
+        vals = entry["value"] if isinstance(entry["value"], list) else [entry["value"]]
+        if not vals or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+            raise ValueError(f"{path}: parameters.{key}: value must be a number or a list of numbers")
+    return data
+
+
+def _c_string(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def generate_params_header(name: str, token: str) -> str:
+    """C header with the Params struct, its defaults and the MODEL_PARAMETERS X-macro."""
+    data = load_parameters(name)
+    params = data["parameters"]
+    lines = [
+        "/* Generated by pipeline/fmus.py from parameters.toml -- do not edit. */",
+        "#ifndef PARAMS_H", "#define PARAMS_H", "",
+        f"#define MODEL_IDENTIFIER {_c_string(name)}",
+        f"#define MODEL_TOKEN {_c_string(token)}", "",
+        "typedef struct {",
+    ]
+    xmacro, defaults = [], []
+    for key, entry in params.items():
+        vals = entry["value"] if isinstance(entry["value"], list) else [entry["value"]]
+        is_array = isinstance(entry["value"], list)
+        lines.append(f"    double {key}{f'[{len(vals)}]' if is_array else ''};")
+        init = ", ".join(repr(float(v)) for v in vals)
+        defaults.append(f"    .{key} = {{{init}}}," if is_array else f"    .{key} = {init},")
+        desc = entry.get("description", "").replace("|", "/")
+        xmacro.append(f"    X({key}, {len(vals)}, {_c_string(entry.get('unit', '1'))}, {_c_string(desc)})")
+    lines += ["} Params;", "", "static const Params PARAMS_DEFAULT = {"] + defaults + ["};", ""]
+    lines += ["#define MODEL_PARAMETERS(X) \\", " \\\n".join(xmacro), "", "#endif", ""]
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- build
+
+
+def _compile(src_dir: Path, out_so: Path) -> None:
+    cc = os.environ.get("CC", "cc")
+    cmd = [cc, *CFLAGS, "-I", str(src_dir), str(src_dir / "fmi3_glue.c"), str(src_dir / "model.c"),
+           "-o", str(out_so), "-lm"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise FmuBuildError(f"compiling {out_so.name} failed:\n{' '.join(cmd)}\n{res.stderr}")
+
+
+def _variables_from_binary(so_path: Path) -> list[dict]:
+    """Ask the compiled library for its variable table (see vm_variables in fmi3_glue.c)."""
+    # A fresh copy: dlopen caches by path, and a rebuilt library must not be shadowed.
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / f"probe_{uuid.uuid4().hex}.so"
+        shutil.copy(so_path, copy)
+        lib = ctypes.CDLL(str(copy))
+        lib.vm_variables.restype = ctypes.c_char_p
+        text = lib.vm_variables().decode()
+    out = []
+    for line in text.strip().splitlines():
+        vr, name, causality, variability, typ, unit, count, start, desc = line.split("|", 8)
+        out.append(dict(vr=int(vr), name=name, causality=causality, variability=variability, type=typ,
+                        unit=unit, count=int(count), start=start, description=desc))
+    return out
+
+
+def _model_description(name: str, token: str, description: str, variables: list[dict]) -> bytes:
+    root = ET.Element("fmiModelDescription", {
+        "fmiVersion": "3.0", "modelName": name, "description": description,
+        "instantiationToken": token, "generationTool": "cav-energy-pipeline (pipeline/fmus.py)",
+        "variableNamingConvention": "flat",
+    })
+    ET.SubElement(root, "CoSimulation", {
+        "modelIdentifier": name, "canHandleVariableCommunicationStepSize": "true",
+        "canGetAndSetFMUState": "false", "canSerializeFMUState": "false",
+        "hasEventMode": "false", "providesIntermediateUpdate": "false",
+    })
+    used = sorted({v["unit"] for v in variables if v["unit"] not in ("", "1")})
+    units = ET.SubElement(root, "UnitDefinitions")
+    for u in used:
+        if u not in UNITS:
+            raise FmuBuildError(f"{name}: unit {u!r} has no definition in pipeline.fmus.UNITS")
+        exps, factor = UNITS[u]
+        unit_el = ET.SubElement(units, "Unit", {"name": u})
+        attrs = {k: str(v) for k, v in exps.items()}
+        if factor != 1.0:
+            attrs["factor"] = repr(factor)
+        ET.SubElement(unit_el, "BaseUnit", attrs)
+    cats = ET.SubElement(root, "LogCategories")
+    for c in ("logStatusOK", "logStatusError"):
+        ET.SubElement(cats, "Category", {"name": c})
+    ET.SubElement(root, "DefaultExperiment", {"startTime": "0", "stepSize": "0.1"})
+    mv = ET.SubElement(root, "ModelVariables")
+    for v in variables:
+        attrs = {"name": v["name"], "valueReference": str(v["vr"]), "description": v["description"],
+                 "causality": v["causality"], "variability": v["variability"]}
+        if v["unit"] not in ("", "1") and v["type"] == "Float64":
+            attrs["unit"] = v["unit"]
+        if v["start"] != "":
+            attrs["start"] = v["start"]
+        el = ET.SubElement(mv, v["type"], attrs)
+        if v["count"] < 0:
+            ET.SubElement(el, "Dimension", {"valueReference": str(-v["count"])})
+        elif v["count"] > 1:
+            ET.SubElement(el, "Dimension", {"start": str(v["count"])})
+    ms = ET.SubElement(root, "ModelStructure")
+    outputs = [v for v in variables if v["causality"] == "output"]
+    for v in outputs:
+        ET.SubElement(ms, "Output", {"valueReference": str(v["vr"])})
+    for v in outputs:
+        ET.SubElement(ms, "InitialUnknown", {"valueReference": str(v["vr"])})
+    ET.indent(root)
+    return b'<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="utf-8")
+
+
+def _build_description(name: str) -> bytes:
+    root = ET.Element("fmiBuildDescription", {"fmiVersion": "3.0"})
+    bc = ET.SubElement(root, "BuildConfiguration", {"modelIdentifier": name})
+    sfs = ET.SubElement(bc, "SourceFileSet", {"language": "C99"})
+    for f in ("fmi3_glue.c", "model.c"):
+        ET.SubElement(sfs, "SourceFile", {"name": f})
+    ET.SubElement(sfs, "IncludeDirectory", {"name": "."})
+    ET.SubElement(bc, "Library", {"name": "m", "description": "C math library (link with -lm)"})
+    ET.indent(root)
+    return b'<?xml version="1.0" encoding="UTF-8"?>\n' + ET.tostring(root, encoding="utf-8")
+
+
+def build_fmu(name: str, dest_dir: Path = Path("fmus")) -> Path:
+    """Compile and package one powertrain FMU; returns the path of ``<dest_dir>/<name>.fmu``."""
+    dest_dir = Path(dest_dir)
+    dest_dir.mkdir(parents=True, exist_ok=True)
+    digest = source_hash(name)
+    token = "{" + str(uuid.UUID(digest[:32])) + "}"
+    data = load_parameters(name)
+    description = data.get("model", {}).get("description", name)
+    with tempfile.TemporaryDirectory(prefix=f"fmu_{name}_") as tmp:
+        src = Path(tmp) / "sources"
+        src.mkdir()
+        for f in GLUE_FILES:
+            shutil.copy(GLUE_DIR / f, src / f)
+        for f in MODEL_FILES:
+            shutil.copy(_model_dir(name) / f, src / f)
+        for f in FMI_HEADERS:
+            shutil.copy(FMI_HEADERS_DIR / f, src / f)
+        (src / "params.h").write_text(generate_params_header(name, token))
+        (src / "buildDescription.xml").write_bytes(_build_description(name))
+        so = Path(tmp) / f"{name}.so"
+        _compile(src, so)
+        variables = _variables_from_binary(so)
+        md = _model_description(name, token, description, variables)
+
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("modelDescription.xml", md)
+            zf.write(so, f"binaries/{PLATFORM}/{name}.so")
+            for f in sorted(src.iterdir()):
+                zf.write(f, f"sources/{f.name}")
+            readme = _model_dir(name) / "readme.md"
+            if readme.exists():
+                zf.write(readme, "documentation/readme.md")
+            zf.writestr(HASH_MEMBER, digest + "\n")
+    out = dest_dir / f"{name}.fmu"
+    tmp_out = out.with_suffix(".fmu.tmp")
+    tmp_out.write_bytes(buf.getvalue())
+    os.replace(tmp_out, out)  # atomic: a concurrent reader never sees half an FMU
+    return out
+
+
+def build_all(dest_dir: Path = Path("fmus")) -> dict[str, Path]:
+    """Build the CV, EV and HEV FMUs into ``dest_dir``; returns {name: fmu path}."""
+    return {name: build_fmu(name, dest_dir) for name in MODELS}
+
+
+def stored_hash(fmu_path: Path) -> str | None:
+    """The build hash recorded inside an FMU, or None if absent or unreadable."""
+    try:
+        with zipfile.ZipFile(fmu_path) as zf:
+            return zf.read(HASH_MEMBER).decode().strip()
+    except (OSError, KeyError, zipfile.BadZipFile):
+        return None
+
+
+def is_stale(name: str, dest_dir: Path = Path("fmus")) -> bool:
+    """True if ``<dest_dir>/<name>.fmu`` is missing or was built from other inputs."""
+    path = Path(dest_dir) / f"{name}.fmu"
+    return not path.exists() or stored_hash(path) != source_hash(name)
+
+
+def ensure_built(dest_dir: Path = Path("fmus")) -> dict[str, Path]:
+    """Build only the FMUs that are missing or out of date; returns {name: fmu path}."""
+    dest_dir = Path(dest_dir)
+    out = {}
+    for name in MODELS:
+        out[name] = build_fmu(name, dest_dir) if is_stale(name, dest_dir) else dest_dir / f"{name}.fmu"
+    return out
+
+
+def validate(path: Path) -> list[str]:
+    """Problems found in an FMU: fmpy's model-description checks plus its buildDescription.xml."""
+    from fmpy.model_description import read_build_description
+
+    from fmpy.validation import validate_fmu
+
+    problems = list(validate_fmu(str(path)))
+    try:
+        configs = read_build_description(str(path), validate=True)
+        if not configs:
+            problems.append("sources/buildDescription.xml is missing")
+    except Exception as exc:  # fmpy raises a bare Exception on schema errors
+        problems.append(str(exc))
+    return problems
+
+
+def build_command(dest_dir: Path = Path("fmus"), force: bool = False) -> int:
+    """Entry point for ``pipeline fmus build``: build (all if ``force``, else stale ones), validate,
+    print a short table. Returns 0 if all three FMUs built and validated, else 1."""
+    try:
+        paths = build_all(dest_dir) if force else ensure_built(dest_dir)
+    except (FmuBuildError, ValueError) as exc:
+        print(f"FMU build failed: {exc}", file=sys.stderr)
+        return 1
+    status = 0
+    print(f"{'model':<6} {'size_kB':>8}  {'validation':<10} fmu")
+    for name, path in paths.items():
+        problems = validate(path)
+        status |= bool(problems)
+        print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  {'ok' if not problems else 'FAILED':<10} {path}")
+        for p in problems:
+            print(f"       - {p}")
+    return status

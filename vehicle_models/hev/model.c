@@ -1,0 +1,337 @@
+/* Power-split hybrid: engine on the carrier, MG1 on the sun, ring gear (with MG2 through its
+ * reduction) to the wheels; NiMH battery; rule-based charge-sustaining energy management.
+ * Equations: readme.md. Shared components: ../fmi/components.h. */
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "vehicle_model.h"
+
+#define NELEM(a) ((int)(sizeof(a) / sizeof((a)[0])))
+
+/* Operating point of the power split for a given ring torque demand and engine point. */
+typedef struct { double w_e, t_e, w_g, t_g, w_m, t_m, p_g, p_m, p_b; } Split;
+
+static Split split(const Params *p, const ModelState *s, double w_r, double t_r_req, double w_e, double t_e) {
+    Split x;
+    double rho = s->rho;
+    x.w_e = w_e;
+    x.t_e = t_e;
+    /* Willis equation: rho w_sun + w_ring = (1 + rho) w_carrier; static torque split of the
+     * carrier torque: sun rho/(1+rho), ring 1/(1+rho). MG1 holds the sun reaction. */
+    x.w_g = ((1.0 + rho) * w_e - w_r) / rho;
+    x.t_g = -t_e * rho / (1.0 + rho);
+    x.w_m = w_r * p->mg2_reduction_ratio;
+    x.t_m = (t_r_req - t_e / (1.0 + rho)) / p->mg2_reduction_ratio;
+    x.p_g = machine_elec_power_w(&s->mg1, x.t_g, x.w_g);
+    x.p_m = machine_elec_power_w(&s->mg2, x.t_m, x.w_m);
+    x.p_b = x.p_g + x.p_m + p->aux_power_w;
+    return x;
+}
+
+/* Fuelled engine speed window at ring speed w_r imposed by MG1's speed limit. */
+static void engine_window(const ModelState *s, double w_r, double *w_lo, double *w_hi) {
+    double rho = s->rho;
+    *w_lo = maxd(s->w_e_min, (w_r - rho * s->w_g_max) / (1.0 + rho));
+    *w_hi = mind(s->engine.speed_max_radps, (w_r + rho * s->w_g_max) / (1.0 + rho));
+}
+
+static double ool_speed(const ModelState *s, double p_e) {
+    double k = clampd(p_e / s->ool_dp_w, 0.0, HEV_OOL_N);
+    int i = (int)k;
+    if (i >= HEV_OOL_N) return s->ool_speed_radps[HEV_OOL_N];
+    return s->ool_speed_radps[i] + (k - i) * (s->ool_speed_radps[i + 1] - s->ool_speed_radps[i]);
+}
+
+static double cap_interp(const ModelState *s, const double *tab, double v) {
+    double k = clampd(v / s->cap_dv_mps, 0.0, HEV_CAP_N);
+    int i = (int)k;
+    if (i >= HEV_CAP_N) return tab[HEV_CAP_N];
+    return tab[i] + (k - i) * (tab[i + 1] - tab[i]);
+}
+
+/* Largest MG2 torque <= t_hi keeping the battery at or below its discharge limit. */
+static double mg2_torque_for_battery(const Params *p, const ModelState *s, double w_r, double w_e, double t_e, double t_hi) {
+    double rho = s->rho, i2 = p->mg2_reduction_ratio;
+    double t_r_hi = t_hi * i2 + t_e / (1.0 + rho);
+    Split x = split(p, s, w_r, t_r_hi, w_e, t_e);
+    if (x.p_b <= s->battery.power_discharge_max_w) return t_hi;
+    double lo = -s->mg2.torque_max_nm, hi = t_hi;
+    for (int it = 0; it < 30; it++) {
+        double mid = 0.5 * (lo + hi);
+        x = split(p, s, w_r, mid * i2 + t_e / (1.0 + rho), w_e, t_e);
+        if (x.p_b > s->battery.power_discharge_max_w) hi = mid; else lo = mid;
+    }
+    return lo;
+}
+
+/* Maximum wheel force at vehicle speed v over engine points and MG2 torque, within MG1/MG2
+ * torque and speed limits and the battery power limits. Tabulated at setup. */
+static void capability_point(const Params *p, const ModelState *s, double v, double *f_best, double *we_best, double *te_best) {
+    double r = p->wheel_radius_m, eta = p->driveline_efficiency, i2 = p->mg2_reduction_ratio, rho = s->rho;
+    double w_r = v * s->w_ring_per_v, w_m = w_r * i2;
+    double t_m_lim = machine_torque_limit_nm(&s->mg2, w_m);
+    double to_force = p->final_drive_ratio * eta / r;
+    *f_best = 0.0; *we_best = 0.0; *te_best = 0.0;
+    /* engine off (EV) */
+    if (fabs(w_r / rho) <= s->w_g_max) {
+        double t_m = mg2_torque_for_battery(p, s, w_r, 0.0, 0.0, t_m_lim);
+        *f_best = maxd(0.0, t_m * i2 * to_force);
+    }
+    double w_lo, w_hi;
+    engine_window(s, w_r, &w_lo, &w_hi);
+    for (int i = 0; i <= 24 && w_lo <= w_hi; i++) {
+        double w_e = w_lo + (w_hi - w_lo) * i / 24.0;
+        double t_full = engine_torque_max_nm(&s->engine, w_e);
+        for (int j = 1; j <= 10; j++) {
+            double t_e = t_full * j / 10.0;
+            double w_g = ((1.0 + rho) * w_e - w_r) / rho, t_g = -t_e * rho / (1.0 + rho);
+            if (fabs(t_g) > machine_torque_limit_nm(&s->mg1, w_g)) continue;
+            double t_m = mg2_torque_for_battery(p, s, w_r, w_e, t_e, t_m_lim);
+            Split x = split(p, s, w_r, t_m * i2 + t_e / (1.0 + rho), w_e, t_e);
+            if (x.p_b < -s->battery.power_charge_max_w) continue;
+            double f = (t_e / (1.0 + rho) + t_m * i2) * to_force;
+            if (f > *f_best) { *f_best = f; *we_best = w_e; *te_best = t_e; }
+        }
+    }
+}
+
+int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
+    memset(s, 0, sizeof *s);
+    if (p->mass_kg <= 0 || p->wheel_radius_m <= 0 || p->battery_capacity_ah <= 0 || p->battery_resistance_ohm <= 0 ||
+        p->sun_teeth <= 0 || p->ring_teeth <= p->sun_teeth) {
+        snprintf(msg, msg_len, "mass, radius, battery capacity/resistance must be > 0 and ring_teeth > sun_teeth > 0");
+        return 1;
+    }
+    if (!(p->engine_peak_efficiency > 0 && p->engine_peak_efficiency < 0.6) ||
+        !(p->machine_peak_efficiency > 0.5 && p->machine_peak_efficiency < 1.0) ||
+        !(p->soc_correction_efficiency > 0 && p->soc_correction_efficiency <= 1.0)) {
+        snprintf(msg, msg_len, "efficiencies out of range");
+        return 1;
+    }
+    s->road.mass_kg = p->mass_kg;
+    s->road.crr = p->crr;
+    s->road.cda_m2 = p->cda_m2;
+    s->road.air_density_kgpm3 = p->air_density_kgpm3;
+    s->road.traction_force_max_n = p->tyre_friction_coeff * p->mass_kg * G_MPS2 * p->driven_axle_load_fraction;
+    s->road.brake_force_max_n = p->mass_kg * p->brake_decel_max_mps2;
+    s->rho = p->sun_teeth / p->ring_teeth;
+    s->w_ring_per_v = p->final_drive_ratio / p->wheel_radius_m;
+    double i_m = p->final_drive_ratio * p->mg2_reduction_ratio;
+    s->m_eff_kg = p->mass_kg + (p->wheel_inertia_kgm2 + p->mg2_inertia_kgm2 * i_m * i_m) /
+                                   (p->wheel_radius_m * p->wheel_radius_m);
+
+    Engine *e = &s->engine;
+    e->n = NELEM(p->engine_speed_table_rpm);
+    if (e->n > MAX_TABLE || NELEM(p->engine_torque_table_nm) != e->n) { snprintf(msg, msg_len, "engine table sizes"); return 1; }
+    for (int i = 0; i < e->n; i++) {
+        e->speed_radps[i] = p->engine_speed_table_rpm[i] * RPM_TO_RADPS;
+        e->torque_max_nm[i] = p->engine_torque_table_nm[i];
+        if (i > 0 && e->speed_radps[i] <= e->speed_radps[i - 1]) { snprintf(msg, msg_len, "engine_speed_table_rpm must increase"); return 1; }
+    }
+    e->displacement_m3 = p->engine_displacement_l * 1e-3;
+    e->fmep_a_pa = p->fmep_a_bar * 1e5;
+    e->fmep_b_pa_per_krpm = p->fmep_b_bar_per_krpm * 1e5;
+    e->fmep_c_pa_per_krpm2 = p->fmep_c_bar_per_krpm2 * 1e5;
+    e->pmep_max_pa = p->pmep_max_bar * 1e5;
+    e->speed_min_radps = e->speed_radps[0];
+    e->speed_max_radps = e->speed_radps[e->n - 1];
+    engine_calibrate(e, p->engine_peak_efficiency);
+    s->w_e_min = maxd(p->engine_min_speed_rpm * RPM_TO_RADPS, e->speed_min_radps);
+    s->fuel_j_per_l = p->fuel_lhv_mj_per_kg * 1e6 * p->fuel_density_kg_per_l;
+    s->p_e_max_w = 0;
+    for (int i = 0; i < e->n; i++) s->p_e_max_w = maxd(s->p_e_max_w, e->speed_radps[i] * e->torque_max_nm[i]);
+
+    Machine *g = &s->mg1, *m = &s->mg2;
+    g->torque_max_nm = p->mg1_torque_max_nm; g->power_max_w = p->mg1_power_max_w; g->speed_max_radps = p->mg1_speed_max_rpm * RPM_TO_RADPS;
+    m->torque_max_nm = p->mg2_torque_max_nm; m->power_max_w = p->mg2_power_max_w; m->speed_max_radps = p->mg2_speed_max_rpm * RPM_TO_RADPS;
+    g->c0 = m->c0 = p->machine_loss_c0;
+    g->c_cu = m->c_cu = p->machine_loss_copper;
+    g->c_fe = m->c_fe = p->machine_loss_iron;
+    g->c_w = m->c_w = p->machine_loss_windage;
+    machine_calibrate(g, p->machine_peak_efficiency);
+    machine_calibrate(m, p->machine_peak_efficiency);
+    s->w_g_max = g->speed_max_radps;
+
+    Battery *b = &s->battery;
+    b->capacity_as = p->battery_capacity_ah * 3600.0;
+    b->voc_soc0_v = p->battery_voc_soc0_v;
+    b->voc_soc1_v = p->battery_voc_soc1_v;
+    b->resistance_ohm = p->battery_resistance_ohm;
+    b->power_discharge_max_w = p->battery_power_discharge_max_w;
+    b->power_charge_max_w = p->battery_power_charge_max_w;
+
+    /* Optimal operating line: for each engine power, the speed with the lowest fuel power. */
+    s->ool_dp_w = s->p_e_max_w / HEV_OOL_N;
+    double eta_peak_ool = 0.0, eta_ool[HEV_OOL_N + 1];
+    for (int k = 0; k <= HEV_OOL_N; k++) {
+        double pw = k * s->ool_dp_w, best = 1e300, w_best = s->w_e_min;
+        for (int i = 0; i <= 200; i++) {
+            double w = s->w_e_min + (e->speed_max_radps - s->w_e_min) * i / 200.0;
+            double t = pw / w;
+            if (t > engine_torque_max_nm(e, w) * (1.0 + 1e-9)) continue;
+            double f = engine_fuel_power_w(e, w, t);
+            if (f < best) { best = f; w_best = w; }
+        }
+        s->ool_speed_radps[k] = w_best;
+        eta_ool[k] = (k > 0 && best < 1e300) ? pw / best : 0.0;
+        if (eta_ool[k] > eta_peak_ool) eta_peak_ool = eta_ool[k];
+    }
+    s->p_min_on_w = s->p_e_max_w;
+    for (int k = 1; k <= HEV_OOL_N; k++)
+        if (eta_ool[k] >= p->engine_min_load_efficiency_ratio * eta_peak_ool) { s->p_min_on_w = k * s->ool_dp_w; break; }
+
+    /* Capability table up to MG2's speed limit. */
+    double v_max = s->mg2.speed_max_radps / (s->w_ring_per_v * p->mg2_reduction_ratio);
+    s->cap_dv_mps = v_max / HEV_CAP_N;
+    for (int k = 0; k <= HEV_CAP_N; k++)
+        capability_point(p, s, k * s->cap_dv_mps, &s->cap_force_n[k], &s->cap_we_radps[k], &s->cap_te_nm[k]);
+    return 0;
+}
+
+void model_start(const Params *p, ModelState *s, Outputs *y, double v0_mps) {
+    s->v_mps = v0_mps;
+    s->soc = p->soc_initial;
+    s->engine_on = 0;
+    s->on_time_s = 0.0;
+    y->speed_mps = v0_mps;
+    y->soc = s->soc;
+}
+
+static double hev_force_max(const void *ctx, double v) {
+    const ModelState *s = ctx;
+    /* 0.5 % below the tabulated optimum so the allocation's interpolated point can always meet it. */
+    return 0.995 * cap_interp(s, s->cap_force_n, v);
+}
+
+void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, double dt, StepInfo *info) {
+    const double r = p->wheel_radius_m, eta = p->driveline_efficiency, i2 = p->mg2_reduction_ratio, rho = s->rho;
+    double v0 = s->v_mps;
+    VehicleStep st = vehicle_step(&s->road, s->m_eff_kg, v0, v_target, dt, hev_force_max, s);
+    info->saturated = st.saturated;
+    double vm = st.v_mean_mps, F = st.force_n;
+    double w_r = vm * s->w_ring_per_v, w_m = w_r * i2;
+    double t_r_req = F >= 0.0 ? F * r / (p->final_drive_ratio * eta) : F * r * eta / p->final_drive_ratio;
+    double p_r = t_r_req * w_r;
+    double w_lo, w_hi;
+    engine_window(s, w_r, &w_lo, &w_hi);
+    int can_run = w_lo <= w_hi;
+    /* With the engine stopped MG1 turns at -w_r / rho; beyond its limit the engine must turn. */
+    int must_spin = fabs(w_r / rho) > s->w_g_max;
+    double t_m_lim = machine_torque_limit_nm(&s->mg2, w_m);
+
+    int on = 0;
+    double p_dem = p_r + p->aux_power_w + p->soc_feedback_gain_w * (p->soc_target - s->soc);
+    if (F >= 0.0 && can_run) {
+        Split ev = split(p, s, w_r, t_r_req, 0.0, 0.0);
+        int ev_ok = !must_spin && ev.t_m <= t_m_lim && ev.p_b <= s->battery.power_discharge_max_w;
+        int high_speed = vm > p->ev_speed_max_mps && p_r > 0.0;
+        if (s->engine_on)
+            on = p_dem > p->engine_off_power_w || s->on_time_s < p->engine_min_on_time_s || high_speed ||
+                 s->soc < p->soc_min || !ev_ok;
+        else
+            on = p_dem > p->engine_on_power_w || high_speed || s->soc < p->soc_min || !ev_ok;
+    }
+
+    Split x;
+    if (on) {
+        /* Load levelling on the optimal operating line: at least the efficient minimum load. */
+        double p_e = clampd(p_dem, s->p_min_on_w, s->p_e_max_w);
+        for (int pass = 0; pass < 2; pass++) {
+            double w_e = clampd(ool_speed(s, p_e), w_lo, w_hi);
+            double t_e = mind(p_e / w_e, engine_torque_max_nm(&s->engine, w_e));
+            x = split(p, s, w_r, t_r_req, w_e, t_e);
+            if (x.p_b < -s->battery.power_charge_max_w) p_e = maxd(0.05 * s->p_e_max_w, p_e + x.p_b + s->battery.power_charge_max_w);
+            else if (x.p_b > s->battery.power_discharge_max_w) p_e = mind(s->p_e_max_w, p_e + x.p_b - s->battery.power_discharge_max_w);
+            else break;
+        }
+        if (x.t_m > t_m_lim || x.p_b > s->battery.power_discharge_max_w) {
+            /* Demand near the limit: use the engine point of the capability table. */
+            double w_e = clampd(cap_interp(s, s->cap_we_radps, vm), w_lo, w_hi);
+            double t_e = mind(cap_interp(s, s->cap_te_nm, vm), engine_torque_max_nm(&s->engine, w_e));
+            if (t_e > 0) x = split(p, s, w_r, t_r_req, w_e, t_e);
+        }
+    } else if (must_spin) {
+        double w_e = maxd(0.0, (w_r - rho * s->w_g_max) / (1.0 + rho));
+        double t_e = -engine_loss_torque_nm(&s->engine, w_e, 0.0); /* motored, unfuelled */
+        x = split(p, s, w_r, t_r_req, w_e, t_e);
+    } else {
+        x = split(p, s, w_r, t_r_req, 0.0, 0.0);
+    }
+
+    double f_dl = F;
+    if (F < 0.0) {
+        /* Series regenerative blending on MG2; friction brakes supply the rest. */
+        double fade = clampd((vm - p->regen_speed_min_mps) / (p->regen_speed_full_mps - p->regen_speed_min_mps), 0.0, 1.0);
+        double f_regen_max = fade * s->road.mass_kg * p->regen_decel_max_mps2;
+        double t_r_target = maxd(t_r_req, -f_regen_max * r * eta / p->final_drive_ratio);
+        double t_m = maxd((t_r_target - x.t_e / (1.0 + rho)) / i2, -t_m_lim);
+        x = split(p, s, w_r, t_m * i2 + x.t_e / (1.0 + rho), x.w_e, x.t_e);
+        if (x.p_b < -s->battery.power_charge_max_w && x.t_m < 0) {
+            double lo = x.t_m, hi = 0.0, w_e = x.w_e, t_e = x.t_e;
+            for (int it = 0; it < 30; it++) {
+                double mid = 0.5 * (lo + hi);
+                Split y2 = split(p, s, w_r, mid * i2 + t_e / (1.0 + rho), w_e, t_e);
+                if (y2.p_b < -s->battery.power_charge_max_w) lo = mid; else hi = mid;
+            }
+            x = split(p, s, w_r, hi * i2 + t_e / (1.0 + rho), w_e, t_e);
+        }
+        double t_r = x.t_e / (1.0 + rho) + x.t_m * i2;
+        f_dl = t_r * p->final_drive_ratio / (eta * r);
+    }
+
+    double t_r = x.t_e / (1.0 + rho) + x.t_m * i2;
+    double fuel_w = (on && x.t_e > 0.0) ? engine_fuel_power_w(&s->engine, x.w_e, x.t_e) : 0.0;
+    BatteryFlow bf = battery_flow(&s->battery, s->soc, x.p_b);
+    s->soc -= bf.current_a * dt / s->battery.capacity_as;
+
+    if (on && !s->engine_on) { y->engine_starts += 1.0; s->on_time_s = 0.0; }
+    s->engine_on = on;
+    if (on) { s->on_time_s += dt; y->engine_on_time_s += dt; }
+
+    double driveline_w = t_r * w_r - f_dl * vm;
+    double friction_w = -(F - f_dl) * vm;
+    y->fuel_energy_j += fuel_w * dt;
+    y->fuel_l += fuel_w * dt / s->fuel_j_per_l;
+    y->fuel_rate_lps = fuel_w / s->fuel_j_per_l;
+    y->engine_loss_energy_j += (fuel_w - x.t_e * x.w_e) * dt;
+    y->battery_chem_energy_j += bf.p_chem_w * dt;
+    y->battery_loss_energy_j += bf.p_loss_w * dt;
+    y->electricity_kwh += x.p_b * dt / 3.6e6;
+    y->motor_loss_energy_j += (x.p_g - x.t_g * x.w_g + x.p_m - x.t_m * x.w_m) * dt;
+    y->driveline_loss_energy_j += driveline_w * dt;
+    y->brake_friction_energy_j += friction_w * dt;
+    if (F < 0.0 && x.p_m < 0.0) y->regen_energy_j += -x.p_m * dt;
+    y->aux_energy_j += p->aux_power_w * dt;
+    y->aero_energy_j += st.f_aero_n * vm * dt;
+    y->rolling_energy_j += st.f_roll_n * vm * dt;
+    y->kinetic_energy_j += 0.5 * s->m_eff_kg * (st.v1_mps * st.v1_mps - v0 * v0);
+    double p_w = F * vm;
+    if (p_w > 0) y->tractive_energy_j += p_w * dt;
+    else y->braking_energy_j -= p_w * dt;
+    y->wheel_power_w = p_w;
+    y->battery_power_w = x.p_b;
+    y->distance_m += vm * dt;
+    y->acceleration_mps2 = (st.v1_mps - v0) / dt;
+    y->speed_mps = st.v1_mps;
+    y->soc = s->soc;
+    y->soc_delta = s->soc - p->soc_initial;
+    y->fuel_soc_corrected_l = y->fuel_l + y->battery_chem_energy_j / (s->fuel_j_per_l * p->soc_correction_efficiency);
+    y->engine_on = on;
+    y->engine_speed_rpm = x.w_e / RPM_TO_RADPS;
+    y->engine_torque_nm = x.t_e;
+    y->engine_power_w = x.t_e * x.w_e;
+    y->mg1_speed_rpm = x.w_g / RPM_TO_RADPS;
+    y->mg1_torque_nm = x.t_g;
+    y->mg1_power_w = x.p_g;
+    y->mg2_speed_rpm = x.w_m / RPM_TO_RADPS;
+    y->mg2_torque_nm = x.t_m;
+    y->mg2_power_w = x.p_m;
+    s->v_mps = st.v1_mps;
+}
+
+double model_max_acceleration(const Params *p, const ModelState *s, double v, int gear) {
+    (void)p; (void)gear;
+    double f = mind(hev_force_max(s, v), s->road.traction_force_max_n);
+    return (f - rolling_force_n(&s->road, v) - aero_force_n(&s->road, v)) / s->m_eff_kg;
+}
