@@ -90,9 +90,9 @@ def per_flow_lines(summary: pd.DataFrame, value: str, ylabel: str, title: str, p
         ax.set_title(f"{title} — CAVs: {_label(ctrl)}")
         ax.grid(alpha=0.3)
     if flagged_any:
-        axes[0][0].plot([], [], "x", color="k", ms=9, mew=2, label="not normalised")
+        axes[0][-1].plot([], [], "x", color="k", ms=9, mew=2, label="not normalised")
     if input_flow_lines:
-        axes[0][0].plot([], [], ls="--", color="0.4", lw=0.8, label="input flux")
+        axes[0][-1].plot([], [], ls="--", color="0.4", lw=0.8, label="input flux")
     axes[0][0].set_ylabel(ylabel)
     axes[0][-1].legend(fontsize=8, loc="best")
     return _save(fig, path)
@@ -126,21 +126,37 @@ def energy_figure(summary: pd.DataFrame, controller: str, powertrains: list[str]
     return _save(fig, path)
 
 
-def driver_histograms(panels: list[tuple[str, pd.DataFrame]], value: str, xlabel: str,
-                      path: Path, ncols: int = 1, suptitle: str = "") -> Path:
-    """Histograms of ``value`` by driver type, one panel per (title, frame with ``driver``)."""
+def driver_histograms(panels: list[tuple], value: str, xlabel: str, path: Path,
+                      ncols: int = 1, suptitle: str = "", share_columns: bool = False) -> Path:
+    """Histograms of ``value`` by driver type, one panel per ``(title, frame[, xlabel])`` (the
+    frame has a ``driver`` column). With ``share_columns`` every panel of a column uses the
+    same bins and x range, so the rows (e.g. penetrations) compare at a glance."""
     n = len(panels)
     nrows = int(np.ceil(n / ncols))
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.4 * ncols + 0.5, 2.6 * nrows + 0.6),
                              squeeze=False, constrained_layout=True)
-    for ax, (title, df) in zip(axes.flat, panels):
+
+    def finite(df):
         v = df[value].to_numpy(float)
-        v = v[np.isfinite(v)]
+        return v[np.isfinite(v)]
+
+    def bins_of(v):
+        lo, hi = np.percentile(v, [0.5, 99.5])
+        return np.linspace(lo, hi if hi > lo else lo + 1, 40)
+
+    col_bins = {}
+    if share_columns:
+        for j in range(ncols):
+            v = np.concatenate([finite(p[1]) for p in panels[j::ncols]] or [np.empty(0)])
+            if len(v):
+                col_bins[j] = bins_of(v)
+    for k, (ax, panel) in enumerate(zip(axes.flat, panels)):
+        title, df = panel[0], panel[1]
+        v = finite(df)
         if len(v) == 0:
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
         else:
-            lo, hi = np.percentile(v, [0.5, 99.5])
-            bins = np.linspace(lo, hi if hi > lo else lo + 1, 40)
+            bins = col_bins.get(k % ncols) if share_columns else bins_of(v)
             for drv in ("human", "cav"):
                 d = df.loc[df["driver"] == drv, value].to_numpy(float)
                 d = d[np.isfinite(d)]
@@ -150,7 +166,7 @@ def driver_histograms(panels: list[tuple[str, pd.DataFrame]], value: str, xlabel
                             label=f"{DRIVER_LABELS[drv]} (n={len(d)}, mean {d.mean():.2f})")
             ax.legend(fontsize=7)
         ax.set_title(title, fontsize=9)
-        ax.set_xlabel(xlabel)
+        ax.set_xlabel(panel[2] if len(panel) > 2 else xlabel)
         ax.set_ylabel("vehicles")
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)

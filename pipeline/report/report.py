@@ -50,6 +50,9 @@ TARGET_PENETRATIONS = (0.0, 0.3, 0.7, 1.0)
 CONTROLLER_ORDER = ("mpc", "acc", "cacc")
 GRID_KEYS = ["flow_vph", "penetration", "seed", "cav_controller"]
 NOT_CONVERGED = "†"
+# An hour of a thousand speed traces is a solid smear; the first 15 minutes of the window keep
+# individual waves readable (aggregates elsewhere use the full window).
+SPEED_WINDOW_S = 900.0
 ENERGY_USE = {"cv": ("fuel_l_per_100km_all", "L/100 km"),
               "hev": ("fuel_l_per_100km_all", "L/100 km, SOC-corrected"),
               "ev": ("electricity_kwh_per_100km_all", "kWh/100 km")}
@@ -422,7 +425,8 @@ def write_report(out_dir: Path) -> Path:
                 "seed")
             if len(g):
                 ids = list(g["scenario_id"]) if all_seeds else [g["scenario_id"].iloc[0]]
-                out.append((f"{100 * p:g} % CAVs, {top_flow:g} veh/h, {controller_label(ctrl)}", ids))
+                who = "all-human reference" if p == 0 else controller_label(ctrl)
+                out.append((f"{100 * p:g} % CAVs, {top_flow:g} veh/h, {who}", ids))
         return out
 
     if traffic_ok:
@@ -450,7 +454,8 @@ def write_report(out_dir: Path) -> Path:
                 panels = [(t, headways(ids)) for t, ids in picks(ctrl, True)]
                 p = figures.driver_histograms(panels, "space_headway_m",
                                               "mean space headway (m)",
-                                              rep / f"fig3_headways{sfx}.png", ncols=2)
+                                              rep / f"fig3_headways{sfx}.png", ncols=1,
+                                              share_columns=True)
                 idx.figure(p, f"Figure 3: space headways ({controller_label(ctrl)})",
                            f"Per-vehicle mean space headway (front to front, m) in the control "
                            f"volume at {top_flow:g} veh/h, human (blue) vs CAV (red), pooled "
@@ -468,11 +473,13 @@ def write_report(out_dir: Path) -> Path:
 
             def fig8(ctrl=ctrl, sfx=sfx):
                 ids = [(t, i[0]) for t, i in picks(ctrl, False)]
-                p = figures.speed_panels(out_dir, ids, rep / f"fig8_speeds{sfx}.png")
+                p = figures.speed_panels(out_dir, ids, rep / f"fig8_speeds{sfx}.png",
+                                         max_window_s=SPEED_WINDOW_S)
                 idx.figure(p, f"Figure 8: vehicle speeds ({controller_label(ctrl)})",
                            f"Speed (m/s) of every vehicle in the control volume over time at "
                            f"{top_flow:g} veh/h (thin lines: human blue, CAV red; at most 400 "
-                           "vehicles drawn) with the fleet mean (black), lowest seed.")
+                           "vehicles drawn) with the fleet mean (black), lowest seed, first "
+                           f"{SPEED_WINDOW_S:g} s of the measured window.")
 
             _attempt(idx, f"Figure 3: space headways ({ctrl})", fig3)
             _attempt(idx, f"Figure 7: time-space density ({ctrl})", fig7)
@@ -537,13 +544,16 @@ def write_report(out_dir: Path) -> Path:
                     for title, ids in picks(ctrl, True):
                         for pt in powertrains:
                             unit = "kWh/100 km" if pt == "ev" else "L/100 km"
-                            panels.append((f"{title}: {pt.upper()} ({unit})",
+                            what = "electricity" if pt == "ev" else "fuel"
+                            panels.append((f"{title}: {pt.upper()}",
                                            en[en["scenario_id"].isin(ids)
-                                              & (en["powertrain"] == pt)]))
+                                              & (en["powertrain"] == pt)],
+                                           f"per-vehicle {what} use ({unit})"))
                     p = figures.driver_histograms(panels, "economy", "per-vehicle energy use "
                                                   "(L/100 km; EV kWh/100 km)",
                                                   rep / f"fig5_fuel_economy{sfx}.png",
-                                                  ncols=len(powertrains))
+                                                  ncols=len(powertrains),
+                                                  share_columns=True)
                     idx.figure(p, f"Figure 5: per-vehicle fuel economy ({controller_label(ctrl)})",
                                f"Per-vehicle energy use at {top_flow:g} veh/h by driver type "
                                "(human blue, CAV red), pooled over seeds; columns: powertrain "
