@@ -155,9 +155,13 @@ class OSQPOptions:
     scaling: int = 10
     # Warm start from the shifted previous solution ("shifted"), OSQP's own previous iterate
     # ("previous") or cold ("none").
-    warm_start: str = "shifted"
+    warm_start: str = "previous"
     # Phase 2 (soft QP, slacks active) is rare and slow to converge (module doc): more iterations.
     soft_max_iter: int = 4000
+    # Representative gap error (m) in the q passed to OSQP's setup, which fixes its cost scaling.
+    setup_gap_error_m: float = 100.0
+    # Call OSQP's compiled solver object directly (False: only the public wrapper API).
+    use_compiled_solver: bool = True
     # A "solved_inaccurate" soft QP is used only if its primal residual (m, m/s) is below this.
     inaccurate_max_residual: float = 0.05
 
@@ -461,11 +465,11 @@ def _shared_qp(params: ModeParameters, settings: MPCSettings) -> ModeQP:
 class _OSQPHandle:
     """One OSQP problem, called through the compiled solver object when the wrapper exposes it."""
 
-    def __init__(self, P, q, A, l, u, kwargs: dict) -> None:
+    def __init__(self, P, q, A, l, u, kwargs: dict, compiled: bool = True) -> None:
         self.solver = osqp.OSQP()
         self.solver.setup(P, q, A, l, u, **kwargs)
         # The compiled object skips the wrapper's per-call allocations (see module doc).
-        self.fast = getattr(self.solver, "_solver", None)
+        self.fast = getattr(self.solver, "_solver", None) if compiled else None
 
     def update(self, q: np.ndarray, l: np.ndarray, u: np.ndarray) -> None:
         if self.fast is not None:
@@ -526,22 +530,32 @@ class _ModeWorkspace:
         self.prev_time_s = -math.inf
         self.prev_pos_m = 0.0
 
+    def _setup_q(self) -> np.ndarray:
+        """q used at OSQP setup. OSQP derives its cost scaling from the setup q and keeps it for
+        every later update, so it is set up with a representative gap error rather than zeros."""
+        q = self.q.copy()
+        p = self.qp.params
+        q[self.qp.iS] = -2 * p.gap_weight * self.options.setup_gap_error_m
+        q[self.qp.iV] = q[self.qp.iS] * p.time_headway_s
+        return q
+
     def _make_hard(self) -> _OSQPHandle:
         qp, nv, nc = self.qp, self.nh_var, self.nh_con
-        return _OSQPHandle(qp.P[:nv, :nv], self.q[:nv], qp.A[:nc, :nv], self.l[:nc], self.u[:nc],
-                           self.options.as_kwargs())
+        return _OSQPHandle(qp.P[:nv, :nv], self._setup_q()[:nv], qp.A[:nc, :nv], self.l[:nc], self.u[:nc],
+                           self.options.as_kwargs(), self.options.use_compiled_solver)
 
     def _make_soft(self) -> _OSQPHandle:
         kw = self.options.as_kwargs()
         kw["max_iter"] = self.options.soft_max_iter
-        return _OSQPHandle(self.qp.P, self.q, self.qp.A, self.l, self.u, kw)
+        return _OSQPHandle(self.qp.P, self._setup_q(), self.qp.A, self.l, self.u, kw,
+                           self.options.use_compiled_solver)
 
     def rebuild(self) -> None:
         """Naive reference: build the matrices and new OSQP problems from scratch."""
         P, A = self.qp.build_matrices()
         nv, nc = self.nh_var, self.nh_con
-        self.hard = _OSQPHandle(P[:nv, :nv], self.q[:nv], A[:nc, :nv], self.l[:nc], self.u[:nc],
-                                self.options.as_kwargs())
+        self.hard = _OSQPHandle(P[:nv, :nv], self._setup_q()[:nv], A[:nc, :nv], self.l[:nc], self.u[:nc],
+                                self.options.as_kwargs(), self.options.use_compiled_solver)
         self.soft = None
         self.has_solution = False
 
