@@ -116,7 +116,9 @@ static double cv_force_max(const void *ctx, double v) {
 static int choose_gear(const Params *p, ModelState *s, double v, double f_req) {
     if (v < 0.05) return 0;
     double pedal = clampd(f_req * v / s->p_rated_w, 0.0, 1.0);
-    double w_lug = f_req > 0 ? s->w_shift_min + pedal * (s->w_shift_full - s->w_shift_min) : s->w_shift_min;
+    /* Quadratic in pedal: light-load cruising lugs at the minimum speed (economy), a deep pedal
+     * holds the engine towards its power band (kick-down). */
+    double w_lug = f_req > 0 ? s->w_shift_min + pedal * pedal * (s->w_shift_full - s->w_shift_min) : s->w_shift_min;
     int desired = -1, strongest = 0;
     double f_best = -1e300;
     double fcap[CV_MAX_GEARS], w_in[CV_MAX_GEARS];
