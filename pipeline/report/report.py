@@ -234,6 +234,9 @@ def _pivot_md(summary: pd.DataFrame, value: str, index: list[str], column: str,
         s["penetration"] = (100 * s["penetration"]).round(1)
     wide = s.pivot_table(index=index, columns=column, values="cell", aggfunc="first")
     wide = wide.reset_index()
+    if "controller" in wide.columns:  # the study's controller first, then the baselines
+        order = {c: i for i, c in enumerate(controller_order(wide["controller"]))}
+        wide = wide.sort_values("controller", key=lambda c: c.map(order), kind="stable")
     wide.columns = [f"{c:g} veh/h" if column == "flow_vph" and isinstance(c, float) else str(c)
                     for c in wide.columns]
     return wide.rename(columns={"penetration": "CAVs (%)", "flow_vph": "flow (veh/h)",
@@ -337,7 +340,7 @@ def write_report(out_dir: Path) -> Path:
         idx.add("## Missing datasets\n\n" + "\n".join(f"- {m}" for m in missing))
     bad = scen[~scen["converged"]]
     if len(bad):
-        lst = "\n".join(f"- `{r.scenario_id}`: {r.note or 'no reason recorded'}"
+        lst = "\n".join(f"  - `{r.scenario_id}`: {r.note or 'no reason recorded'}"
                         for r in bad.itertuples())
         notes.append(f"{len(bad)} scenario(s) where the travel-time search did not converge:\n"
                      + lst)
@@ -348,8 +351,16 @@ def write_report(out_dir: Path) -> Path:
                         "mean_speed_mps"])
     f_sum = None
     if fleet is not None:
-        fl = fleet[fleet["scenario_id"].isin(set(scen["scenario_id"]))].merge(
-            scen[["scenario_id", "converged", "note", "_flow", "_pen"]], on="scenario_id")
+        # The grid keys come from the scenario table, the one source of truth for them.
+        fl = fleet.drop(columns=[c for c in GRID_KEYS if c in fleet.columns]).merge(
+            scen[["scenario_id", *GRID_KEYS, "converged", "note", "_flow", "_pen"]],
+            on="scenario_id")
+    if fleet is not None and fl.empty:
+        missing.append("`fleet.parquet` has no row for the scenarios in `scenarios.parquet` "
+                       "(energy figures skipped)")
+        idx.add(f"- {missing[-1]}")
+        fleet = None
+    if fleet is not None:
         fl_tag = by_controller(fl)
         vals = ["savings_pct_all", "savings_pct_human", "savings_pct_cav",
                 "cav_improvement_pct", "fuel_l_per_100km_all",
