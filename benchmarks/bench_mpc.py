@@ -142,10 +142,11 @@ def main() -> None:
     o = base.osqp
     variants = {
         "production": base,
-        "warm start = OSQP's previous iterate": dataclasses.replace(base, osqp=dataclasses.replace(o, warm_start="previous")),
+        "warm start = shifted previous solution": dataclasses.replace(base, osqp=dataclasses.replace(o, warm_start="shifted")),
+        "setup q with zero gap error (cost scaling)": dataclasses.replace(base, osqp=dataclasses.replace(o, setup_gap_error_m=0.0)),
         "warm start = none (cold)": dataclasses.replace(base, osqp=dataclasses.replace(o, warm_start="none")),
         "public osqp wrapper (update/solve)": dataclasses.replace(base, osqp=dataclasses.replace(o, use_compiled_solver=False)),
-        "OSQP defaults rho 0.1, eps 1e-3/1e-3": dataclasses.replace(base, osqp=dataclasses.replace(o, rho=0.1, eps_rel=1e-3)),
+        "eps_rel 1e-3 (OSQP default; looser rows)": dataclasses.replace(base, osqp=dataclasses.replace(o, eps_rel=1e-3)),
         "check_termination 25 (OSQP default)": dataclasses.replace(base, osqp=dataclasses.replace(o, check_termination=25)),
         "check_termination 1": dataclasses.replace(base, osqp=dataclasses.replace(o, check_termination=1)),
         "polishing on": dataclasses.replace(base, osqp=dataclasses.replace(o, polishing=True)),

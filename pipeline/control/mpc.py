@@ -149,7 +149,7 @@ class OSQPOptions:
     adaptive_rho: bool = True
     adaptive_rho_interval: int = 25  # fixed, for determinism (0 = OSQP's timing-based default)
     check_termination: int = 5
-    rho: float = 0.03
+    rho: float = 0.1
     sigma: float = 1e-6
     alpha: float = 1.6
     scaling: int = 10
@@ -658,6 +658,10 @@ class MPCController:
         self._plan_u = np.zeros(0)
         self.n_steps = 0
         self._grid_cache: dict[int, np.ndarray] = {}
+        # Set the OSQP problems up now (a few hundred us each), not inside a control step.
+        self._workspace("anticipative")
+        if settings.connected_enabled:
+            self._workspace("connected")
 
     # -- helpers ---------------------------------------------------------------------------
 
