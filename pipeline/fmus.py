@@ -273,7 +273,7 @@ def build_fmu(name: str, dest_dir: Path = Path("fmus")) -> Path:
                 zf.write(readme, "documentation/readme.md")
             zf.writestr(HASH_MEMBER, digest + "\n")
     out = dest_dir / f"{name}.fmu"
-    tmp_out = out.with_suffix(".fmu.tmp")
+    tmp_out = dest_dir / f".{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.fmu.tmp"  # unique: parallel builders
     tmp_out.write_bytes(buf.getvalue())
     os.replace(tmp_out, out)  # atomic: a concurrent reader never sees half an FMU
     return out

@@ -28,7 +28,7 @@ def mpc_accel_bound_mps2(speed_mps: np.ndarray) -> np.ndarray:
     return np.minimum.reduce([b + m * v for m, b in MPC_BOUNDS])
 
 
-def capability_table(speed_mps: np.ndarray | None = None, fmu_dir: Path = Path("fmus")) -> pd.DataFrame:
+def capability_table(speed_mps: np.ndarray | None = None, fmu_dir: Path = fmus.REPO_ROOT / "fmus") -> pd.DataFrame:
     """Max acceleration on a flat road (m/s^2) per gear and overall, from the CV FMU.
 
     Columns: ``speed_mps``, ``gear_1_mps2`` ... ``gear_8_mps2`` (NaN where the gear cannot run
@@ -55,7 +55,7 @@ def capability_table(speed_mps: np.ndarray | None = None, fmu_dir: Path = Path("
     return df
 
 
-def write_capability_map(out_dir: Path, fmu_dir: Path = Path("fmus")) -> tuple[Path, Path]:
+def write_capability_map(out_dir: Path, fmu_dir: Path = fmus.REPO_ROOT / "fmus") -> tuple[Path, Path]:
     """Write ``cv_capability.csv`` and ``cv_capability.png`` into ``out_dir``; returns both paths."""
     import matplotlib
 

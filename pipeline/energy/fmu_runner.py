@@ -254,3 +254,14 @@ class PowertrainFMU:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def load_epa_cycle(path: str | Path, dt_s: float = 0.1) -> np.ndarray:
+    """Speed trace (m/s) of an EPA cycle file (columns ``cycSecs``, ``cycMps``, 1 Hz), linearly
+    resampled every ``dt_s`` seconds; the resampled trace keeps the cycle's accelerations."""
+    import pandas as pd
+
+    df = pd.read_csv(path)
+    t, v = df["cycSecs"].to_numpy(float), df["cycMps"].to_numpy(float)
+    t_new = np.arange(0.0, t[-1] + 1e-9, dt_s)
+    return np.interp(t_new, t, v)
