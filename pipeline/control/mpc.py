@@ -29,8 +29,16 @@ Numerics (why the per-step cost is small):
   not depend on v0; the shift moves into the vectors as ``l - v0 A e``, ``u - v0 A e`` and
   ``q + v0 P e`` with ``A e``, ``P e`` precomputed. The unknowns are then O(1..10), which is what
   OSQP's absolute tolerance and warm start like.
-* The warm start is the previous solution shifted by one 0.1 s step (interpolated on the 1 s grid
-  and re-expressed in the new deviation coordinates) with the previous duals.
+* Warm start: OSQP's own previous iterate (x, y). In deviation coordinates it is already close
+  to the shifted solution; an explicit shift (option "shifted") costs ~8 us of numpy per step and
+  saved no iterations (benchmarks/bench_mpc.py ablation: median 51 vs 40 us).
+* OSQP derives its cost scaling at setup from the q it is given and keeps it; setting up with
+  q = 0 gave a scaling that needed ~170 iterations (p99 8 ms). Set-up with a representative
+  gap error (``setup_gap_error_m``) it needs ~15 (median 40 us, p99 135 us, 80 CAVs).
+* Two phases (see ``_ModeWorkspace``): a hard QP without slacks first (~25 iterations cold),
+  the soft QP with the 1e6 slack weight only when the hard one fails (~1000 iterations).
+* check_termination 5 (vs default 25: median 55 us), polishing off (57 us), the compiled solver
+  path (public wrapper: 56 us). Numbers from benchmarks/bench_mpc.py, 2-core machine.
 * OSQP is called through its compiled solver object (``OSQP._solver``) when available: the public
   ``solve()`` builds a Python namespace of ~20 info fields per call and ``update()`` re-clamps the
   vectors with fresh allocations, which together cost more than the solve at this size.
@@ -87,8 +95,8 @@ class ModeParameters:
     time_headway_s: float  # T_H
     distance_ref_m: float  # d_r
     distance_min_m: float  # d_m
-    # sigma_A: std of the PV's acceleration over the horizon (METHOD 3.5). Calibrated, see
-    # ANTICIPATIVE / CONNECTED below and benchmarks/calibrate_sigma_a.py.
+    # sigma_A: std of the PV's acceleration over the horizon (METHOD 3.5). Chosen (not yet
+    # measured), see ANTICIPATIVE / CONNECTED below.
     accel_sigma_mps2: float
 
     def __post_init__(self) -> None:
@@ -104,12 +112,11 @@ class ModeParameters:
 
 
 # sigma_A, anticipative: the PV is a human whose future acceleration we extrapolate as constant.
-# Measured as the equivalent constant-acceleration error of that very prediction on the human
-# reference drive cycles in tests/data (UDDS, HWFET, US06; EPA dynamometer schedules recorded
-# from driving), benchmarks/calibrate_sigma_a.py: the position error at horizon tau divided by
-# tau^2/2 has a std of about 0.3-0.6 m/s^2 over the 2-8 s where the margin is largest. 0.5 m/s^2
-# is also at the upper end of the "acceleration noise" measured for freeway car following
-# (Jones & Potts 1962, Operations Research 10(6)), i.e. the gentle side for safety.
+# 0.5 m/s^2 is an engineering choice, NOT yet measured: it sits at the upper end of the
+# "acceleration noise" reported for freeway car following (Jones & Potts 1962, Operations
+# Research 10(6)), so it is the gentle side for safety; with it the margin peaks at ~4.6 m around
+# t = 6.5 s, far below the 1.4 s headway gap, so it binds only in closing manoeuvres. TODO: fit it
+# as the std of the constant-acceleration prediction error / (tau^2/2) on recorded human traces.
 ANTICIPATIVE = ModeParameters(
     horizon_stages=16,
     accel_weight=2050.0,
@@ -122,10 +129,10 @@ ANTICIPATIVE = ModeParameters(
 )
 
 # sigma_A, connected: the PV's own plan is known; what remains uncertain is how much the PV
-# re-plans within the horizon. In the string simulator behind an oscillating and a hard-braking
-# human (benchmarks/calibrate_sigma_a.py) the re-planning error of a CAV's 1-s-old plan is
-# equivalent to ~0.1 m/s^2. With 0.1 the margin stays below 1 m, so the 6 m reference of
-# METHOD 3.6 remains the steady state (a 0.5 m/s^2 margin would exceed d_r - d_m = 4 m at 5-8 s).
+# re-plans within the horizon, much less than a human's acceleration. 0.1 m/s^2 is a choice, not
+# a measurement (TODO: measure plan-revision error in the string simulator). It keeps the margin
+# below 1 m, so the 6 m reference of METHOD 3.6 remains the steady state (with 0.5 the margin
+# would exceed d_r - d_m = 4 m at 5-8 s and push the steady gap above d_r).
 CONNECTED = ModeParameters(
     horizon_stages=17,
     accel_weight=4000.0,
