@@ -235,8 +235,11 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
 
     Split x;
     if (on) {
-        /* Load levelling on the optimal operating line: at least the efficient minimum load. */
-        double p_e = clampd(p_dem, s->p_min_on_w, s->p_e_max_w);
+        /* Load levelling on the optimal operating line: below the SOC target the engine runs at
+         * least at its efficient minimum load (surplus charges the battery); above it, it follows
+         * the demand down to the switch-off power, so a forced-on engine cannot overcharge. */
+        double p_floor = s->soc < p->soc_target ? s->p_min_on_w : p->engine_off_power_w;
+        double p_e = clampd(p_dem, p_floor, s->p_e_max_w);
         for (int pass = 0; pass < 2; pass++) {
             double w_e = clampd(ool_speed(s, p_e), w_lo, w_hi);
             double t_e = mind(p_e / w_e, engine_torque_max_nm(&s->engine, w_e));
