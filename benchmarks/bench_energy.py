@@ -35,6 +35,29 @@ from pipeline.energy.synthetic import synthetic_scenario, write_road_load_model
 TARGET_PER_WORKER = 300.0
 
 
+def _burn(n: int) -> float:
+    t0 = time.perf_counter()
+    acc = 0
+    for i in range(n):
+        acc += i * i
+    return time.perf_counter() - t0
+
+
+def _cpu_parallel_capacity(n_procs: int) -> float:
+    """Throughput of ``n_procs`` processes of pure CPU work relative to one: what the machine
+    can give, whatever the code (SMT siblings and shared hosts give less than ``n_procs``)."""
+    import multiprocessing as mp
+
+    n = 5_000_000
+    one = _burn(n)
+    with mp.get_context("spawn").Pool(n_procs) as pool:
+        pool.map(_burn, [1000] * n_procs)  # start-up outside the measurement
+        t0 = time.perf_counter()
+        pool.map(_burn, [n] * n_procs)
+        many = time.perf_counter() - t0
+    return n_procs * one / many
+
+
 def _synthetic_input(root: Path, n_vehicles: int, per_scenario: int) -> None:
     rows, k = [], 0
     while n_vehicles > 0:
@@ -49,8 +72,10 @@ def _synthetic_input(root: Path, n_vehicles: int, per_scenario: int) -> None:
     store.write_table_atomic(pa.Table.from_pylist(rows), root / "scenarios.parquet")
 
 
-def _one_run(src: Path, workdir: Path, n_workers: int, wf, fmu_paths, runner) -> tuple[float, int]:
-    from dask.distributed import Client, LocalCluster
+def _one_run(src: Path, workdir: Path, n_workers: int, wf, fmu_paths,
+             runner) -> tuple[float, int, float]:
+    """Wall time, rows written and the summed compute time of the tasks on the workers."""
+    from dask.distributed import Client, LocalCluster, get_task_stream
 
     out = workdir / f"w{n_workers}"
     shutil.rmtree(out, ignore_errors=True)
@@ -63,11 +88,14 @@ def _one_run(src: Path, workdir: Path, n_workers: int, wf, fmu_paths, runner) ->
         # Imports are a once-per-worker cost, not throughput: pay them before the clock.
         client.run(importlib.import_module, "pipeline.energy.stage")
         kw = {} if fmu_paths is None else {"fmu_paths": fmu_paths, "runner": runner}
-        t0 = time.perf_counter()
-        run_energy(wf, out, scheduler=cluster.scheduler_address, progress=True, **kw)
-        wall_s = time.perf_counter() - t0
+        with get_task_stream(client) as stream:
+            t0 = time.perf_counter()
+            run_energy(wf, out, scheduler=cluster.scheduler_address, progress=True, **kw)
+            wall_s = time.perf_counter() - t0
+        compute_s = sum(ss["stop"] - ss["start"] for rec in stream.data
+                        for ss in rec["startstops"] if ss["action"] == "compute")
     rows = len(store.read_dataset(out, "energy", columns=["status"]))
-    return wall_s, rows
+    return wall_s, rows, compute_s
 
 
 def main() -> None:
@@ -106,18 +134,23 @@ def main() -> None:
               f"vehicles_per_task: {wf.energy.vehicles_per_task}, cores: {os.cpu_count()}")
         rates = {}
         for n in [int(w) for w in args.workers.split(",")]:
-            wall_s, rows = _one_run(src, workdir, n, wf, fmu_paths, runner)
+            wall_s, rows, compute_s = _one_run(src, workdir, n, wf, fmu_paths, runner)
             rates[n] = rows / wall_s
             vehicles = rows // len(wf.energy.powertrains)
             print(f"workers={n}: {vehicles} vehicles, {rows} evaluations in {wall_s:.2f} s -> "
                   f"{vehicles / wall_s:.0f} vehicles/s, {rates[n]:.0f} evaluations/s, "
                   f"{rates[n] / n:.0f} evaluations/s/worker "
                   f"({'meets' if rates[n] / n >= TARGET_PER_WORKER else 'BELOW'} the "
-                  f"{TARGET_PER_WORKER:.0f}/s/worker target)")
+                  f"{TARGET_PER_WORKER:.0f}/s/worker target); task compute time "
+                  f"{compute_s:.2f} s in total, {1e3 * compute_s / rows:.2f} ms per evaluation")
         if 1 in rates:
             for n, r in rates.items():
                 if n > 1:
-                    print(f"scaling efficiency 1 -> {n} workers: {r / (n * rates[1]):.0%}")
+                    cap = _cpu_parallel_capacity(n)
+                    print(f"scaling efficiency 1 -> {n} workers: {r / (n * rates[1]):.0%} "
+                          f"(speed-up {r / rates[1]:.2f}x; this machine's pure-CPU speed-up "
+                          f"with {n} processes is {cap:.2f}x, so relative to the hardware "
+                          f"{r / rates[1] / cap:.0%})")
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
 

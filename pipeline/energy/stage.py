@@ -6,10 +6,11 @@ per vehicle per powertrain, one partition per scenario) and ``DIR/fleet.parquet`
 
 How the work is cut and why
 ---------------------------
-* A task is one scenario's chunk of ``energy.vehicles_per_task`` vehicles. The task gets only
-  the scenario id and the chunk's vehicle ids and reads its own rows from the scenario's
-  partition (a Parquet filter on ``vehicle_id``), so trajectories never travel through the
-  scheduler and the driver never holds more than the vehicle-id column of one scenario. Chunks
+* A task is one scenario's chunk of ``energy.vehicles_per_task`` consecutive arrivals. The
+  task gets only the scenario id, the chunk's vehicle ids and their time window, and reads its
+  own rows from the scenario's partition (Parquet filters on ``vehicle_id`` and ``time_s``,
+  the latter skipping row groups), so trajectories never travel through the scheduler and the
+  driver never holds more than the id and time columns of one scenario. Chunks
   of hundreds of vehicles keep dask's per-task overhead (~1 ms) negligible against the
   per-vehicle model time.
 * Each worker process loads each FMU once (``_RUNNERS``, a per-process cache keyed by runner,
@@ -80,6 +81,10 @@ class ChunkTask:
     rules: CycleRules
     fmu_paths: tuple[tuple[str, str], ...]  # (powertrain, FMU path), in output order
     runner: str = DEFAULT_RUNNER
+    # Every row of these vehicles lies in this time window; a filter on it lets Parquet skip
+    # row groups (trajectories are written in time order), so a task reads about its own
+    # share of the partition rather than all of it.
+    time_window_s: tuple[float, float] = (-math.inf, math.inf)
 
 
 # ---- worker side -------------------------------------------------------------------------
@@ -113,21 +118,39 @@ def _drop_runner(spec: str, fmu_path: str) -> None:
 
 def _read_chunk(task: ChunkTask) -> pa.Table:
     path = store.partition_path(Path(task.out_dir), "trajectories", task.scenario_id)
-    table = pq.read_table(path, columns=_TRAJECTORY_COLUMNS,
-                          filters=[("vehicle_id", "in", list(task.vehicle_ids))])
-    return table.sort_by([("vehicle_id", "ascending"), ("time_s", "ascending")])
+    filters = [("vehicle_id", "in", list(task.vehicle_ids))]
+    lo_s, hi_s = task.time_window_s
+    if math.isfinite(lo_s):
+        filters.append(("time_s", ">=", lo_s))
+    if math.isfinite(hi_s):
+        filters.append(("time_s", "<=", hi_s))
+    # Dictionary-decoded strings cost more than the rest of the read together.
+    table = pq.read_table(path, columns=_TRAJECTORY_COLUMNS, filters=filters,
+                          read_dictionary=["vehicle_id", "driver"])
+    return table.unify_dictionaries().combine_chunks()
 
 
-def _split_vehicles(table: pa.Table) -> dict[str, tuple[int, int]]:
-    """Row span [start, stop) of each vehicle in a table sorted by vehicle id."""
+def _group_rows(table: pa.Table) -> dict[str, np.ndarray]:
+    """Row indices of each vehicle, in time order."""
     if table.num_rows == 0:
         return {}
-    enc = table.column("vehicle_id").combine_chunks().dictionary_encode()
-    codes = enc.indices.to_numpy()
-    starts = np.flatnonzero(np.r_[True, codes[1:] != codes[:-1]])
-    stops = np.r_[starts[1:], len(codes)]
-    names = enc.dictionary.to_pylist()
-    return {names[codes[s]]: (int(s), int(e)) for s, e in zip(starts, stops)}
+    col = table.column("vehicle_id").chunk(0)
+    codes = col.indices.to_numpy(zero_copy_only=False)
+    # Rows arrive in time order; a stable sort on the vehicle code alone keeps it, and a
+    # vehicle whose rows do not is sorted on its own below (cheaper than a full lexsort).
+    order = np.argsort(codes, kind="stable")
+    sorted_codes = codes[order]
+    starts = np.flatnonzero(np.r_[True, sorted_codes[1:] != sorted_codes[:-1]])
+    stops = np.r_[starts[1:], len(order)]
+    names = col.dictionary.to_pylist()
+    t = table.column("time_s").to_numpy()
+    rows = {}
+    for s, e in zip(starts, stops):
+        idx = order[s:e]
+        if np.any(np.diff(t[idx]) < 0):
+            idx = idx[np.argsort(t[idx], kind="stable")]
+        rows[names[sorted_codes[s]]] = idx
+    return rows
 
 
 def _empty_result() -> dict[str, float]:
@@ -141,22 +164,24 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
     partition or a missing runner module raises (and is retried by dask).
     """
     table = _read_chunk(task)
-    spans = _split_vehicles(table)
+    rows = _group_rows(table)
     t_all = table.column("time_s").to_numpy()
     x_all = table.column("position_m").to_numpy()
     v_all = table.column("speed_mps").to_numpy()
-    drivers = table.column("driver")
+    if table.num_rows:
+        drv = table.column("driver").chunk(0)
+        driver_names = drv.dictionary.to_pylist()
+        driver_codes = drv.indices.to_numpy(zero_copy_only=False)
 
     cols: dict[str, list] = {name: [] for name in ENERGY.names}
     for vid in task.vehicle_ids:
-        span = spans.get(vid)
-        if span is None:
+        idx = rows.get(vid)
+        if idx is None:
             outcome, driver = None, ""
             status = "failed: no trajectory rows"
         else:
-            s, e = span
-            driver = drivers[s].as_py()
-            outcome = build_cycle(t_all[s:e], x_all[s:e], v_all[s:e], task.rules)
+            driver = driver_names[driver_codes[idx[0]]]
+            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules)
             status = outcome.status
         for powertrain, fmu_path in task.fmu_paths:
             res, row_status = _empty_result(), status
@@ -189,11 +214,44 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
 
 # ---- driver side -------------------------------------------------------------------------
 
-def _vehicle_ids(out_dir: Path, scenario_id: str) -> list[str]:
+@dataclass(frozen=True)
+class _Chunk:
+    vehicle_ids: tuple[str, ...]
+    time_window_s: tuple[float, float]
+
+
+def _plan_chunks(out_dir: Path, scenario_id: str, per_task: int) -> tuple[list[_Chunk], int]:
+    """Cut a scenario's vehicles, in order of appearance, into chunks; also count vehicles.
+
+    Reads only the vehicle id and time columns. Consecutive arrivals share a time window, so
+    each chunk's window covers a small part of the partition.
+    """
     path = store.partition_path(out_dir, "trajectories", scenario_id)
-    col = pq.read_table(path, columns=["vehicle_id"], read_dictionary=["vehicle_id"])
-    ids = pc.unique(col.column("vehicle_id").combine_chunks().dictionary_decode())
-    return sorted(ids.to_pylist())
+    t = pq.read_table(path, columns=["vehicle_id", "time_s"], read_dictionary=["vehicle_id"])
+    t = t.unify_dictionaries().combine_chunks()
+    if t.num_rows == 0:
+        return [], 0
+    vid = t.column("vehicle_id").chunk(0)
+    if vid.null_count:  # rows that belong to no vehicle cannot be given a status: say so
+        print(f"energy: warning: {scenario_id}: {vid.null_count} trajectory rows without a "
+              f"vehicle_id are ignored", file=sys.stderr)
+    times = t.column("time_s")
+    # A NaN time would fall outside any window filter and hide the defect from validation.
+    windowed = times.null_count == 0 and not pc.any(pc.is_nan(times)).as_py()
+    frame = pd.DataFrame({"code": vid.indices.fill_null(-1).to_numpy(),
+                          "t": times.to_numpy(zero_copy_only=False)})
+    span = frame[frame["code"] >= 0].groupby("code")["t"].agg(["min", "max"])
+    names = vid.dictionary.to_pylist()
+    ids = [names[c] for c in span.index]
+    t_min, t_max = span["min"].to_numpy(), span["max"].to_numpy()
+    order = sorted(range(len(ids)), key=lambda i: (t_min[i], ids[i]))
+    chunks = []
+    for k in range(0, len(order), per_task):
+        part = order[k:k + per_task]
+        window = (float(t_min[part].min()), float(t_max[part].max())) if windowed \
+            else (-math.inf, math.inf)
+        chunks.append(_Chunk(tuple(ids[i] for i in part), window))
+    return chunks, len(ids)
 
 
 def _default_fmu_paths(powertrains: list[str]) -> dict[str, Path]:
@@ -308,16 +366,16 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
         # Submitted scenario by scenario: dask favours earlier submissions, so scenarios
         # complete (and are written and freed) roughly in order.
         for sid in scenario_ids:
-            ids = _vehicle_ids(out_dir, sid)
-            chunks = [tuple(ids[i:i + per_task]) for i in range(0, len(ids), per_task)]
-            expected[sid] = len(ids) * len(fmu_pairs)
+            chunks, n_vehicles = _plan_chunks(out_dir, sid, per_task)
+            expected[sid] = n_vehicles * len(fmu_pairs)
             pending[sid] = len(chunks)
             results[sid] = []
             n_evals += expected[sid]
             if not chunks:  # a scenario without vehicles is done: an empty partition
                 _write_scenario(out_dir, sid, [], 0)
             for k, chunk in enumerate(chunks):
-                task = ChunkTask(str(out_dir.resolve()), sid, chunk, rules[sid], fmu_pairs, runner)
+                task = ChunkTask(str(out_dir.resolve()), sid, chunk.vehicle_ids, rules[sid],
+                                 fmu_pairs, runner, chunk.time_window_s)
                 fut = client.submit(evaluate_chunk, task, key=f"energy-{run_token}-{sid}-{k}",
                                     retries=3, pure=False)
                 futures[fut] = sid
