@@ -1,0 +1,41 @@
+"""Unit checks of the FMU builder's inputs (no compiler needed)."""
+
+import pytest
+
+from pipeline import fmus
+
+
+@pytest.mark.parametrize("name", fmus.MODELS)
+def test_parameter_files_load_and_generate_a_header(name):
+    data = fmus.load_parameters(name)
+    assert data["model"]["identifier"] == name
+    header = fmus.generate_params_header(name, "{token}")
+    assert "typedef struct" in header and f'#define MODEL_IDENTIFIER "{name}"' in header
+    for key in data["parameters"]:
+        assert f"X({key}," in header
+
+
+def test_parameter_values_match_method_table():
+    p = {n: fmus.load_parameters(n)["parameters"] for n in fmus.MODELS}
+    assert [p[n]["mass_kg"]["value"] for n in fmus.MODELS] == [1868.0, 2110.0, 1938.0]
+    assert all(p[n]["cda_m2"]["value"] == 1.08 and p[n]["crr"]["value"] == 0.009 for n in fmus.MODELS)
+    assert p["cv"]["engine_peak_efficiency"]["value"] == 0.36
+    assert p["hev"]["engine_peak_efficiency"]["value"] == 0.41
+    assert p["ev"]["motor_power_max_w"]["value"] == 140000.0 and p["ev"]["motor_peak_efficiency"]["value"] == 0.98
+    assert (p["hev"]["mg1_power_max_w"]["value"], p["hev"]["mg2_power_max_w"]["value"]) == (85000.0, 66000.0)
+    assert p["hev"]["machine_peak_efficiency"]["value"] == 0.96
+    # Peak engine power from the full-load curves.
+    for name, kw in (("cv", 154.0), ("hev", 82.0)):
+        rpm = p[name]["engine_speed_table_rpm"]["value"]
+        nm = p[name]["engine_torque_table_nm"]["value"]
+        assert max(r * t for r, t in zip(rpm, nm)) * 0.10471975511965977 / 1e3 == pytest.approx(kw, rel=0.005)
+
+
+def test_source_hash_is_stable_and_model_specific():
+    assert fmus.source_hash("cv") == fmus.source_hash("cv")
+    assert fmus.source_hash("cv") != fmus.source_hash("ev")
+
+
+def test_unknown_model_is_rejected():
+    with pytest.raises(ValueError, match="unknown powertrain"):
+        fmus.load_parameters("diesel")
