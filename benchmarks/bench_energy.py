@@ -10,9 +10,11 @@ reading each chunk's trajectories, building cycles, loading the FMUs once per wo
 every cycle through every powertrain, writing the partitions and the fleet table. Trajectories
 are shared between runs by a symbolic link; energy output goes to a fresh folder each time.
 
-Synthetic input: one default-workflow road (3.65 km, 0.1 s steps) with Poisson arrivals at
-1800 veh/h, split into scenarios of ``--per-scenario`` vehicles (a 1 h scenario at
-2000 veh/h holds about 2000). Target (issue 5): >= 300 evaluations per second per worker.
+Synthetic input: the default workflow's road (3.65 km, 0.1 s steps) with Poisson arrivals at
+1800 veh/h, split into scenarios of ``--per-scenario`` vehicles. The defaults (8 scenarios of
+250) match a ``workflows/default.toml`` run (2 flows x 4 penetrations, 10 min measured, about
+2000 vehicles); ``--vehicles 6000 --per-scenario 2000`` mimics 1 h scenarios at 2000 veh/h.
+Target (issue 5): >= 300 evaluations per second per worker.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from pipeline.energy.stage import run_energy
 from pipeline.energy.synthetic import synthetic_scenario, write_road_load_model
 
 TARGET_PER_WORKER = 300.0
+DEFAULT_WORKFLOW = Path(__file__).resolve().parents[1] / "workflows" / "default.toml"
 
 
 def _burn(n: int) -> float:
@@ -101,9 +104,11 @@ def _one_run(src: Path, workdir: Path, n_workers: int, wf, fmu_paths,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", nargs="?", type=Path, help="existing output folder with trajectories/")
-    ap.add_argument("--workflow", type=Path, default=None, help="workflow file (default: built-in defaults)")
-    ap.add_argument("--vehicles", type=int, default=1600, help="synthetic vehicles in total")
-    ap.add_argument("--per-scenario", type=int, default=800, help="synthetic vehicles per scenario")
+    ap.add_argument("--workflow", type=Path, default=DEFAULT_WORKFLOW,
+                    help="workflow file (default: workflows/default.toml)")
+    ap.add_argument("--vehicles", type=int, default=2000, help="synthetic vehicles in total")
+    ap.add_argument("--per-scenario", type=int, default=250,
+                    help="synthetic vehicles per scenario")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
     ap.add_argument("--model", choices=("fmu", "roadload"), default="fmu",
                     help="powertrain FMUs, or the road-load test double (orchestration only)")

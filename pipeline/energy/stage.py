@@ -19,9 +19,10 @@ How the work is cut and why
   library and re-instantiating afterwards crashes (FIELD-NOTES).
 * Tasks are submitted with ``retries=3`` (re-run on an exception), and a worker that dies
   mid-task has its tasks rescheduled on the others by the scheduler (up to
-  ``distributed.scheduler.allowed-failures`` deaths per task), so no vehicle is lost. A scenario's partition is written atomically by the
-  driver (``store.write_partition``) only when all its chunks are back, after checking that it
-  holds exactly vehicles x powertrains rows; a re-run skips scenarios whose partition exists.
+  ``distributed.scheduler.allowed-failures`` deaths per task), so no vehicle is lost. A
+  scenario's partition is written atomically by the driver (``store.write_partition``) only
+  when all its chunks are back, after checking that it holds exactly vehicles x powertrains
+  rows; a re-run skips scenarios whose partition exists.
 * Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` returns a status,
   and a model error on one vehicle fails only that vehicle-powertrain row.
 
@@ -170,8 +171,8 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
     v_all = table.column("speed_mps").to_numpy()
     if table.num_rows:
         drv = table.column("driver").chunk(0)
-        driver_names = drv.dictionary.to_pylist()
-        driver_codes = drv.indices.to_numpy(zero_copy_only=False)
+        driver_names = drv.dictionary.to_pylist() + [""]  # last entry: a missing driver
+        driver_codes = drv.indices.fill_null(len(driver_names) - 1).to_numpy()
 
     cols: dict[str, list] = {name: [] for name in ENERGY.names}
     for vid in task.vehicle_ids:
@@ -196,7 +197,8 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                         row_status = f"failed: {powertrain} model returned non-finite {bad[0]}"
                         res = _empty_result()  # a failed row carries no half-valid numbers
                 except Exception as exc:  # one vehicle's model failure must not stop the run
-                    _drop_runner(task.runner, fmu_path)
+                    if not isinstance(exc, ValueError):  # a rejected input leaves it usable
+                        _drop_runner(task.runner, fmu_path)
                     row_status = f"failed: {powertrain} model error: {type(exc).__name__}: {exc}"
             dist_m = res["distance_m"]
             per100 = 1e5 / dist_m if dist_m > 0 else math.nan
@@ -357,6 +359,9 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
     else:
         client = Client(scheduler)
     try:
+        if cluster is None:
+            _check_shared_paths(client, [out_dir / "trajectories",
+                                         *(Path(p) for _, p in fmu_pairs)])
         run_token = uuid.uuid4().hex[:8]  # keys unique per run on a long-lived scheduler
         futures = {}
         pending: dict[str, int] = {}
@@ -407,6 +412,22 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _missing_paths(paths: list[str]) -> list[str]:
+    return [p for p in paths if not os.path.exists(p)]
+
+
+def _check_shared_paths(client, paths: list[Path]) -> None:
+    """Fail early, with the reason, when workers of an external cluster cannot see the files."""
+    wanted = [str(Path(p).resolve()) for p in paths]
+    blind = {w: miss for w, miss in client.run(_missing_paths, wanted).items() if miss}
+    if blind:
+        worker, miss = next(iter(blind.items()))
+        raise RuntimeError(f"energy: {len(blind)} dask worker(s) cannot see {miss[0]} (e.g. "
+                           f"{worker}); the energy stage reads trajectories and FMUs by path, "
+                           f"so its workers need the output folder and the FMUs on a shared "
+                           f"file system under the same paths")
 
 
 def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_rows: int) -> None:

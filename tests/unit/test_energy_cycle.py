@@ -101,7 +101,8 @@ def test_partial_traverse_rules():
     t, x, v = trace()
     # recording started with the vehicle already inside the control volume
     s = build_cycle(t[300:], x[300:], v[300:], rules()).status
-    assert s == "excluded: partial traverse (already inside the control volume when its trace starts)"
+    assert s == ("excluded: partial traverse "
+                 "(already inside the control volume when its trace starts)")
     # still on the road when the trace ends
     s = build_cycle(t[:1000], x[:1000], v[:1000], rules()).status
     assert s == "excluded: partial traverse (still on the road at the end)"
