@@ -22,7 +22,7 @@ How the work is cut and why
   ``distributed.scheduler.allowed-failures`` deaths per task), so no vehicle is lost. A
   scenario's partition is written atomically by the driver (``store.write_partition``) only
   when all its chunks are back, after checking that it holds exactly vehicles x powertrains
-  rows; a re-run skips scenarios whose partition exists.
+  rows; a re-run skips scenarios whose partition exists and is newer than the trajectories.
 * Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` returns a status,
   and a model error on one vehicle fails only that vehicle-powertrain row.
 
@@ -311,6 +311,17 @@ class _Progress:
             print(file=sys.stderr, flush=True)
 
 
+def _is_done(out_dir: Path, scenario_id: str) -> bool:
+    """An energy partition counts as done only if it is newer than its trajectories: a
+    scenario re-simulated by the traffic stage (e.g. by the normalisation search) must be
+    evaluated again rather than keep the energy of its previous trajectories."""
+    energy = store.partition_path(out_dir, "energy", scenario_id)
+    if not energy.exists():
+        return False
+    traj = store.partition_path(out_dir, "trajectories", scenario_id)
+    return energy.stat().st_mtime_ns >= traj.stat().st_mtime_ns
+
+
 def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | None = None,
                progress: bool = True, *, fmu_paths: dict[str, Path] | None = None,
                runner: str = DEFAULT_RUNNER) -> pd.DataFrame:
@@ -331,7 +342,7 @@ def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | N
                                 f"(run the traffic stage first)")
     if (out_dir / "energy").exists():
         store.remove_stale_temporaries(out_dir / "energy")
-    todo = [s for s in scenario_ids if not store.has_partition(out_dir, "energy", s)]
+    todo = [s for s in scenario_ids if not _is_done(out_dir, s)]
     skipped = len(scenario_ids) - len(todo)
     if progress and skipped:
         print(f"energy: {skipped} scenario(s) already done, skipped", file=sys.stderr)

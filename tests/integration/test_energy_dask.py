@@ -226,6 +226,15 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
             for s in counts} == mtimes
     pd.testing.assert_frame_equal(again, fleet)
 
+    # Re-simulated trajectories make their scenario's energy stale: only it is evaluated again.
+    traj = store.partition_path(tmp_path, "trajectories", "f1800-p50")
+    later = mtimes["f1800-p50"] + 10**9
+    os.utime(traj, ns=(later, later))
+    run_energy(wf, tmp_path, scheduler=addr, progress=False,
+               fmu_paths=_models(tmp_path), runner=TEST_RUNNER)
+    now = {s: store.partition_path(tmp_path, "energy", s).stat().st_mtime_ns for s in counts}
+    assert now["f1800-p0"] == mtimes["f1800-p0"] and now["f1800-p50"] != mtimes["f1800-p50"]
+
 
 def test_real_fmus(cluster, tmp_path):
     pytest.importorskip("pipeline.energy.fmu_runner")
