@@ -74,14 +74,17 @@ def cluster(tmp_path_factory):
             c.wait_for_workers(2, timeout=30)
         yield addr, procs
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in procs.values():
+        # Workers first: a scheduler stopped under them makes them wait to reconnect.
+        for name in ("w0", "w1", "scheduler"):
+            p = procs.get(name)
+            if p is None or p.poll() is not None:
+                continue
+            p.terminate()
             try:
-                p.wait(timeout=10)
+                p.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 p.kill()
+                p.wait(timeout=5)
 
 
 def _models(tmp: Path, sleep_s: float = 0.0) -> dict[str, Path]:
@@ -270,8 +273,8 @@ def test_killed_worker_loses_no_vehicles(cluster, tmp_path):
     n = {"a": 24, "b": 24, "c": 18}
     for k, (sid, nv) in enumerate(n.items()):
         store.write_partition(tmp_path, "trajectories", sid, synthetic_traces(nv, seed=10 + k))
-    # 30 ms per cycle: a task of 6 vehicles x 3 powertrains lasts about 0.5 s
-    models = _models(tmp_path, sleep_s=0.03)
+    # 20 ms per cycle: a task of 6 vehicles x 3 powertrains lasts about 0.4 s
+    models = _models(tmp_path, sleep_s=0.02)
 
     result, error = {}, []
 
