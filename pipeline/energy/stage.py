@@ -354,7 +354,14 @@ def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | N
         rules = _rules_by_scenario(wf, out_dir, todo)
         _run_tasks(out_dir, todo, rules, fmu_pairs, runner, wf.energy.vehicles_per_task,
                    scheduler, workers, progress)
-    return write_fleet(out_dir)
+    fleet = write_fleet(out_dir)
+    if progress and not fleet.empty:
+        # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here too.
+        n = fleet[["n_vehicles", "n_ok", "n_excluded", "n_failed"]].sum()
+        print(f"energy: {n['n_vehicles']} vehicle-powertrain rows: {n['n_ok']} ok, "
+              f"{n['n_excluded']} excluded (partial traverse), {n['n_failed']} failed "
+              f"(reasons in the status column of {out_dir / 'energy'})", file=sys.stderr)
+    return fleet
 
 
 def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRules],
