@@ -411,6 +411,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
             except Exception as exc:  # the chunk failed on every retry: report, keep going
                 errors.append(f"{sid}: {type(exc).__name__}: {exc}")
                 pending[sid] = -1
+                results.pop(sid, None)  # this scenario cannot be written in this run
                 continue
             finally:
                 fut.release()
