@@ -93,7 +93,9 @@ def read_dataset(root: Path, dataset: str, columns: list[str] | None = None,
 
 def read_partition(root: Path, dataset: str, scenario_id: str,
                    columns: list[str] | None = None) -> pd.DataFrame:
-    df = pq.read_table(partition_path(root, dataset, scenario_id), columns=columns).to_pandas()
+    # partitioning=None: the directory name is not parsed (the id is known, added below)
+    df = pq.read_table(partition_path(root, dataset, scenario_id), columns=columns,
+                       partitioning=None).to_pandas()
     if columns is None or "scenario_id" in columns:
         df.insert(0, "scenario_id", scenario_id)
     return df
