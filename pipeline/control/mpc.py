@@ -822,6 +822,12 @@ class MPCController:
                 np.maximum(s_alpha, s_low, out=s_alpha)
                 np.subtract(s_alpha, p.distance_min_m, out=u[qp.rSAFE])
                 ref = s_r[1:] - p.distance_ref_m
+                # Never reference a position beyond free driving at v_max (the free-road
+                # reference): a gap target that v_max makes unreachable only presses the
+                # solution against the speed bound with huge duals, which took OSQP thousands
+                # of iterations in SUMO (platoons cruising at v_max behind a far leader). The
+                # cost changes only at stages whose gap target lies beyond what v_max allows.
+                np.minimum(ref, p.time_headway_s * v0 + v_max * qp.times_s[1:], out=ref)
             # Gap cost (3.2): linear term of q_d (s + T_H v - ref)^2.
             np.multiply(ref, -2 * p.gap_weight, out=q[qp.iS])
             np.multiply(q[qp.iS], p.time_headway_s, out=q[qp.iV])
