@@ -14,12 +14,7 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
         snprintf(msg, msg_len, "mass_kg, wheel_radius_m must be > 0 and cda_m2, crr >= 0");
         return 1;
     }
-    s->road.mass_kg = p->mass_kg;
-    s->road.crr = p->crr;
-    s->road.cda_m2 = p->cda_m2;
-    s->road.air_density_kgpm3 = p->air_density_kgpm3;
-    s->road.traction_force_max_n = p->tyre_friction_coeff * p->mass_kg * G_MPS2 * p->driven_axle_load_fraction;
-    s->road.brake_force_max_n = p->mass_kg * p->brake_decel_max_mps2;
+    s->road = road_from_params(p);
 
     Engine *e = &s->engine;
     e->n = NELEM(p->engine_speed_table_rpm);

@@ -16,12 +16,7 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
         snprintf(msg, msg_len, "motor_peak_efficiency must be in (0.5, 1)");
         return 1;
     }
-    s->road.mass_kg = p->mass_kg;
-    s->road.crr = p->crr;
-    s->road.cda_m2 = p->cda_m2;
-    s->road.air_density_kgpm3 = p->air_density_kgpm3;
-    s->road.traction_force_max_n = p->tyre_friction_coeff * p->mass_kg * G_MPS2 * p->driven_axle_load_fraction;
-    s->road.brake_force_max_n = p->mass_kg * p->brake_decel_max_mps2;
+    s->road = road_from_params(p);
     s->w_per_v = p->reduction_ratio / p->wheel_radius_m;
     s->m_eff_kg = p->mass_kg + (p->wheel_inertia_kgm2 + p->motor_inertia_kgm2 * p->reduction_ratio * p->reduction_ratio) /
                                    (p->wheel_radius_m * p->wheel_radius_m);

@@ -34,6 +34,14 @@ typedef struct {
     double brake_force_max_n;    /* service brake limit (positive number) */
 } Road;
 
+/* Every model's Params carries the road-load fields under these names (its parameters.toml). */
+#define road_from_params(p) ((Road){                                                        \
+    .mass_kg = (p)->mass_kg, .crr = (p)->crr, .cda_m2 = (p)->cda_m2,                         \
+    .air_density_kgpm3 = (p)->air_density_kgpm3,                                             \
+    .traction_force_max_n = (p)->tyre_friction_coeff * (p)->mass_kg * G_MPS2 *               \
+                            (p)->driven_axle_load_fraction,                                  \
+    .brake_force_max_n = (p)->mass_kg * (p)->brake_decel_max_mps2})
+
 static inline double rolling_force_n(const Road *r, double v_mps) {
     /* Rolling resistance acts only while the wheels turn; at rest the brakes hold the car. */
     return v_mps > 0.0 ? r->mass_kg * G_MPS2 * r->crr : 0.0;

@@ -109,12 +109,7 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
         snprintf(msg, msg_len, "efficiencies out of range");
         return 1;
     }
-    s->road.mass_kg = p->mass_kg;
-    s->road.crr = p->crr;
-    s->road.cda_m2 = p->cda_m2;
-    s->road.air_density_kgpm3 = p->air_density_kgpm3;
-    s->road.traction_force_max_n = p->tyre_friction_coeff * p->mass_kg * G_MPS2 * p->driven_axle_load_fraction;
-    s->road.brake_force_max_n = p->mass_kg * p->brake_decel_max_mps2;
+    s->road = road_from_params(p);
     s->rho = p->sun_teeth / p->ring_teeth;
     s->w_ring_per_v = p->final_drive_ratio / p->wheel_radius_m;
     double i_m = p->final_drive_ratio * p->mg2_reduction_ratio;
