@@ -24,9 +24,8 @@ def _parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run a stage of the study")
     rsub = run.add_subparsers(dest="stage", required=True)
-    t = rsub.add_parser("traffic", help="SUMO runs -> trajectories/, scenarios.parquet")
-    _workflow_args(t)
-    for name, hlp in (("energy", "trajectories -> energy/, fleet.parquet (dask)"),
+    for name, hlp in (("traffic", "SUMO runs -> trajectories/, scenarios.parquet"),
+                      ("energy", "trajectories -> energy/, fleet.parquet (dask)"),
                       ("study", "traffic, energy and report in one go, resumable")):
         e = rsub.add_parser(name, help=hlp)
         _workflow_args(e)
@@ -62,7 +61,8 @@ def _run(args) -> int:
     if args.stage == "traffic":
         from pipeline.traffic.stage import run_traffic
 
-        table = run_traffic(wf, out, workers=args.workers, progress=progress)
+        table = run_traffic(wf, out, workers=args.workers, progress=progress,
+                            scheduler=args.scheduler)
         print(table[["scenario_id", "supported_flow_vph", "mean_travel_time_s",
                      "collisions"]].to_string(index=False))
         print(f"wrote {out}/trajectories/ and {out}/scenarios.parquet")

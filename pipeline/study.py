@@ -87,14 +87,15 @@ def _copy_accepted(search_dir: Path, out_dir: Path, trial: Trial, grid_id: str) 
 
 
 def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = None,
-                           progress: bool = True) -> pd.DataFrame:
+                           progress: bool = True, scheduler: str | None = None) -> pd.DataFrame:
     """Run the traffic grid with tuned CAV speeds; returns the normalisation table."""
     out_dir = Path(out_dir)
     n = wf.normalisation
     grid = scenarios_of(wf)
     refs = [sc for sc in grid if sc.penetration == 0.0]
     cav = [sc for sc in grid if sc.penetration > 0.0]
-    ref_table = traffic_stage.run_traffic(wf, out_dir, workers, scenarios=refs, progress=progress)
+    ref_table = traffic_stage.run_traffic(wf, out_dir, workers, scenarios=refs,
+                                          progress=progress, scheduler=scheduler)
     t_ref = {(r.flow_vph, r.seed): r.mean_travel_time_s for r in ref_table.itertuples()}
     search_dir = out_dir / "normalisation"
     history: dict[str, list[tuple[float, float]]] = {sc.scenario_id: [] for sc in cav}
@@ -113,7 +114,8 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
             print(f"normalisation: iteration {it + 1}/{n.max_iterations}, "
                   f"{len(batch)} scenario(s)", file=sys.stderr, flush=True)
         table = traffic_stage.run_traffic(wf, search_dir, workers, scenarios=list(batch.values()),
-                                          progress=progress).set_index("scenario_id")
+                                          progress=progress, scheduler=scheduler
+                                          ).set_index("scenario_id")
         still = []
         for sc in active:
             sid = sc.scenario_id
@@ -169,8 +171,8 @@ def run_study(wf: Workflow, out_dir: Path, scheduler: str | None = None,
 
     out_dir = Path(out_dir)
     if wf.normalisation.enabled:
-        normalise_travel_times(wf, out_dir, workers, progress)
+        normalise_travel_times(wf, out_dir, workers, progress, scheduler)
     else:
-        traffic_stage.run_traffic(wf, out_dir, workers, progress=progress)
+        traffic_stage.run_traffic(wf, out_dir, workers, progress=progress, scheduler=scheduler)
     run_energy(wf, out_dir, scheduler=scheduler, workers=workers, progress=progress)
     return write_report(out_dir)

@@ -50,6 +50,29 @@ def run_one(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
     return row
 
 
+def _run_one_isolated(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
+    """``run_one`` in a child Python process: used on dask workers, whose processes may run
+    several tasks at once in threads while libsumo holds one simulation per process."""
+    import pickle
+    import subprocess
+    import tempfile
+
+    with tempfile.NamedTemporaryFile(suffix=".pkl", delete=False) as f:
+        pickle.dump((wf, sc, str(out_dir)), f)
+    try:
+        code = ("import pickle, sys; from pipeline.traffic.stage import run_one; "
+                "wf, sc, out = pickle.load(open(sys.argv[1], 'rb')); "
+                "pickle.dump(run_one(wf, sc, out), open(sys.argv[1], 'wb'))")
+        proc = subprocess.run([sys.executable, "-c", code, f.name], capture_output=True,
+                              text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"scenario {sc.scenario_id} failed:\n{proc.stderr[-4000:]}")
+        with open(f.name, "rb") as g:
+            return pickle.load(g)
+    finally:
+        Path(f.name).unlink(missing_ok=True)
+
+
 def write_manifest(wf: Workflow, out_dir: Path, stage: str) -> None:
     path = Path(out_dir) / "manifest.json"
     manifest = store.read_json(path) if path.exists() else {}
@@ -78,10 +101,13 @@ def _say(msg: str) -> None:
 
 
 def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
-                scenarios: list[Scenario] | None = None, progress: bool = True) -> pd.DataFrame:
+                scenarios: list[Scenario] | None = None, progress: bool = True,
+                scheduler: str | None = None) -> pd.DataFrame:
     """Run (or resume) every scenario of ``wf`` and return the scenario table.
 
-    ``scenarios`` overrides the workflow's grid (used by travel-time normalisation)."""
+    ``scenarios`` overrides the workflow's grid (used by travel-time normalisation). With
+    ``scheduler`` the scenarios run as tasks on that dask distributed cluster (each in its own
+    child process on the worker); the workers must see ``out_dir`` under the same path."""
     import pyarrow.parquet  # noqa: F401  (makes pa.parquet available in collect_scenarios)
 
     out_dir = Path(out_dir)
@@ -98,7 +124,20 @@ def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
     workers = max(1, min(workers, len(todo) or 1))
     t0 = time.perf_counter()
     done = 0
-    if todo:
+    if todo and scheduler:
+        from distributed import Client, as_completed
+
+        with Client(scheduler) as client:
+            futs = {client.submit(_run_one_isolated, wf, sc, out_dir, pure=False, retries=2): sc
+                    for sc in todo}
+            for fut in as_completed(futs):
+                row = fut.result()
+                done += 1
+                if progress:
+                    _say(f"  [{n_skip + done}/{n_all}] {futs[fut].scenario_id}: "
+                         f"{row['supported_flow_vph']:.0f} veh/h supported, "
+                         f"collisions {row['collisions']}, {row['wall_time_s']:.1f} s")
+    elif todo:
         # max_tasks_per_child=1: a fresh process (and libsumo instance) per scenario.
         with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=1) as pool:
             futures = {pool.submit(run_one, wf, sc, out_dir): sc for sc in todo}
