@@ -71,8 +71,7 @@ def time_space_figure(out_dir: Path, scenario_id: str, path: Path,
 def draw_speeds(ax, out_dir: Path, scenario_id: str, max_window_s: float | None = None,
                 max_vehicles: int = 400):
     """Speed of every vehicle over time (thin lines by driver type) with the fleet mean."""
-    _, boundary_m, _, _ = _road_length(out_dir)
-    length_m = _road_length(out_dir)[0]
+    length_m, boundary_m, _, _ = _road_length(out_dir)
     t0, t1 = _window(out_dir, scenario_id)
     if max_window_s:
         t1 = min(t1, t0 + max_window_s)
