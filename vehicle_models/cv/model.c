@@ -30,13 +30,7 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
             return 1;
         }
     }
-    e->displacement_m3 = p->engine_displacement_l * 1e-3;
-    e->fmep_a_pa = p->fmep_a_bar * 1e5;
-    e->fmep_b_pa_per_krpm = p->fmep_b_bar_per_krpm * 1e5;
-    e->fmep_c_pa_per_krpm2 = p->fmep_c_bar_per_krpm2 * 1e5;
-    e->pmep_max_pa = p->pmep_max_bar * 1e5;
-    e->speed_min_radps = e->speed_radps[0];
-    e->speed_max_radps = e->speed_radps[e->n - 1];
+    engine_friction_from_params(e, p);
     if (!(p->engine_peak_efficiency > 0 && p->engine_peak_efficiency < 0.6)) {
         snprintf(msg, msg_len, "engine_peak_efficiency must be in (0, 0.6)");
         return 1;
@@ -218,14 +212,7 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
     y->driveline_loss_energy_j += (driveline_w + clutch_w) * dt;
     y->clutch_loss_energy_j += clutch_w * dt;
     y->brake_friction_energy_j += friction_w * dt;
-    y->aero_energy_j += st.f_aero_n * vm * dt;
-    y->rolling_energy_j += st.f_roll_n * vm * dt;
-    y->kinetic_energy_j += 0.5 * m_eff * (st.v1_mps * st.v1_mps - v0 * v0);
-    double p_w = F * vm;
-    if (p_w > 0) y->tractive_energy_j += p_w * dt;
-    else y->braking_energy_j -= p_w * dt;
-    y->wheel_power_w = p_w;
-    y->distance_m += vm * dt;
+    account_road_step(y, &st, v0, m_eff, dt);
     y->acceleration_mps2 = (st.v1_mps - v0) / dt;
     y->speed_mps = st.v1_mps;
     y->fuel_soc_corrected_l = y->fuel_l;

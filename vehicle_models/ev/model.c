@@ -119,15 +119,8 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
     y->brake_friction_energy_j += friction_w * dt;
     if (p_motor < 0.0) y->regen_energy_j += -p_motor * dt;
     y->aux_energy_j += p->aux_power_w * dt;
-    y->aero_energy_j += st.f_aero_n * vm * dt;
-    y->rolling_energy_j += st.f_roll_n * vm * dt;
-    y->kinetic_energy_j += 0.5 * s->m_eff_kg * (st.v1_mps * st.v1_mps - v0 * v0);
-    double p_w = F * vm;
-    if (p_w > 0) y->tractive_energy_j += p_w * dt;
-    else y->braking_energy_j -= p_w * dt;
-    y->wheel_power_w = p_w;
+    account_road_step(y, &st, v0, s->m_eff_kg, dt);
     y->battery_power_w = p_batt;
-    y->distance_m += vm * dt;
     y->acceleration_mps2 = (st.v1_mps - v0) / dt;
     y->speed_mps = st.v1_mps;
     y->soc = s->soc;

@@ -34,6 +34,18 @@ typedef struct {
     double brake_force_max_n;    /* service brake limit (positive number) */
 } Road;
 
+/* Engine geometry and friction (bar in the parameter files, Pa here), for the models that have
+ * an engine; the speed table must already be in e->speed_radps. */
+#define engine_friction_from_params(e, p) do {                                              \
+    (e)->displacement_m3 = (p)->engine_displacement_l * 1e-3;                                \
+    (e)->fmep_a_pa = (p)->fmep_a_bar * 1e5;                                                  \
+    (e)->fmep_b_pa_per_krpm = (p)->fmep_b_bar_per_krpm * 1e5;                                \
+    (e)->fmep_c_pa_per_krpm2 = (p)->fmep_c_bar_per_krpm2 * 1e5;                              \
+    (e)->pmep_max_pa = (p)->pmep_max_bar * 1e5;                                              \
+    (e)->speed_min_radps = (e)->speed_radps[0];                                              \
+    (e)->speed_max_radps = (e)->speed_radps[(e)->n - 1];                                     \
+} while (0)
+
 /* Every model's Params carries the road-load fields under these names (its parameters.toml). */
 #define road_from_params(p) ((Road){                                                        \
     .mass_kg = (p)->mass_kg, .crr = (p)->crr, .cda_m2 = (p)->cda_m2,                         \

@@ -64,6 +64,22 @@ typedef struct {
     MODEL_EXTRA_OUTPUTS(VM_DECLARE_OUTPUT)
 } Outputs;
 
+/* The road-side energy accounts, kept the same way by every model from one vehicle_step
+ * result: wheel power split into tractive / braking energy, drag, rolling, kinetic energy
+ * and distance. The powertrain-side accounts stay in each model. */
+static inline void account_road_step(Outputs *y, const VehicleStep *st, double v0_mps,
+                                     double m_eff_kg, double dt_s) {
+    double vm = st->v_mean_mps;
+    y->aero_energy_j += st->f_aero_n * vm * dt_s;
+    y->rolling_energy_j += st->f_roll_n * vm * dt_s;
+    y->kinetic_energy_j += 0.5 * m_eff_kg * (st->v1_mps * st->v1_mps - v0_mps * v0_mps);
+    double p_w = st->force_n * vm;
+    if (p_w > 0) y->tractive_energy_j += p_w * dt_s;
+    else y->braking_energy_j -= p_w * dt_s;
+    y->wheel_power_w = p_w;
+    y->distance_m += vm * dt_s;
+}
+
 /* Compute derived constants (e.g. map scale factors giving the specified peak efficiency) and
  * check the parameters. Returns 0 on success, else writes a message. Called only when the
  * parameters changed, so it may be slow-ish (it runs once per instance in practice). */

@@ -124,13 +124,7 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
         e->torque_max_nm[i] = p->engine_torque_table_nm[i];
         if (i > 0 && e->speed_radps[i] <= e->speed_radps[i - 1]) { snprintf(msg, msg_len, "engine_speed_table_rpm must increase"); return 1; }
     }
-    e->displacement_m3 = p->engine_displacement_l * 1e-3;
-    e->fmep_a_pa = p->fmep_a_bar * 1e5;
-    e->fmep_b_pa_per_krpm = p->fmep_b_bar_per_krpm * 1e5;
-    e->fmep_c_pa_per_krpm2 = p->fmep_c_bar_per_krpm2 * 1e5;
-    e->pmep_max_pa = p->pmep_max_bar * 1e5;
-    e->speed_min_radps = e->speed_radps[0];
-    e->speed_max_radps = e->speed_radps[e->n - 1];
+    engine_friction_from_params(e, p);
     engine_calibrate(e, p->engine_peak_efficiency);
     s->w_e_min = maxd(p->engine_min_speed_rpm * RPM_TO_RADPS, e->speed_min_radps);
     s->fuel_j_per_l = p->fuel_lhv_mj_per_kg * 1e6 * p->fuel_density_kg_per_l;
@@ -301,15 +295,8 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
     y->brake_friction_energy_j += friction_w * dt;
     if (F < 0.0 && x.p_m < 0.0) y->regen_energy_j += -x.p_m * dt;
     y->aux_energy_j += p->aux_power_w * dt;
-    y->aero_energy_j += st.f_aero_n * vm * dt;
-    y->rolling_energy_j += st.f_roll_n * vm * dt;
-    y->kinetic_energy_j += 0.5 * s->m_eff_kg * (st.v1_mps * st.v1_mps - v0 * v0);
-    double p_w = F * vm;
-    if (p_w > 0) y->tractive_energy_j += p_w * dt;
-    else y->braking_energy_j -= p_w * dt;
-    y->wheel_power_w = p_w;
+    account_road_step(y, &st, v0, s->m_eff_kg, dt);
     y->battery_power_w = x.p_b;
-    y->distance_m += vm * dt;
     y->acceleration_mps2 = (st.v1_mps - v0) / dt;
     y->speed_mps = st.v1_mps;
     y->soc = s->soc;
