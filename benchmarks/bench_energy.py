@@ -32,7 +32,7 @@ import pyarrow as pa
 from pipeline import store
 from pipeline.config import load_workflow
 from pipeline.energy.stage import run_energy
-from pipeline.energy.synthetic import synthetic_scenario, write_road_load_model
+from pipeline.energy.synthetic import synthetic_scenario
 
 TARGET_PER_WORKER = 300.0
 DEFAULT_WORKFLOW = Path(__file__).resolve().parents[1] / "workflows" / "default.toml"
@@ -75,8 +75,7 @@ def _synthetic_input(root: Path, n_vehicles: int, per_scenario: int) -> None:
     store.write_table_atomic(pa.Table.from_pylist(rows), root / "scenarios.parquet")
 
 
-def _one_run(src: Path, workdir: Path, n_workers: int, wf, fmu_paths,
-             runner) -> tuple[float, int, float]:
+def _one_run(src: Path, workdir: Path, n_workers: int, wf) -> tuple[float, int, float]:
     """Wall time, rows written and the summed compute time of the tasks on the workers."""
     from dask.distributed import Client, LocalCluster, get_task_stream
 
@@ -90,10 +89,9 @@ def _one_run(src: Path, workdir: Path, n_workers: int, wf, fmu_paths,
                       dashboard_address=None) as cluster, Client(cluster) as client:
         # Imports are a once-per-worker cost, not throughput: pay them before the clock.
         client.run(importlib.import_module, "pipeline.energy.stage")
-        kw = {} if fmu_paths is None else {"fmu_paths": fmu_paths, "runner": runner}
         with get_task_stream(client) as stream:
             t0 = time.perf_counter()
-            run_energy(wf, out, scheduler=cluster.scheduler_address, progress=True, **kw)
+            run_energy(wf, out, scheduler=cluster.scheduler_address, progress=True)
             wall_s = time.perf_counter() - t0
         compute_s = sum(ss["stop"] - ss["start"] for rec in stream.data
                         for ss in rec["startstops"] if ss["action"] == "compute")
@@ -110,8 +108,6 @@ def main() -> None:
     ap.add_argument("--per-scenario", type=int, default=250,
                     help="synthetic vehicles per scenario")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
-    ap.add_argument("--model", choices=("fmu", "roadload"), default="fmu",
-                    help="powertrain FMUs, or the road-load test double (orchestration only)")
     args = ap.parse_args()
 
     wf = load_workflow(args.workflow)
@@ -125,21 +121,15 @@ def main() -> None:
             print(f"synthetic input: {args.vehicles} vehicles in "
                   f"{len(store.list_partitions(src, 'trajectories'))} scenario(s), "
                   f"{time.perf_counter() - t0:.1f} s to generate")
-        fmu_paths, runner = None, None
-        if args.model == "roadload":
-            fmu_paths = {p: write_road_load_model(workdir / f"{p}.json", p)
-                         for p in wf.energy.powertrains}
-            runner = "pipeline.energy.synthetic:RoadLoadModel"
-        else:
-            from pipeline.fmus import ensure_built
+        from pipeline.fmus import ensure_built
 
-            ensure_built(Path(__file__).resolve().parents[1] / "fmus")  # not timed
+        ensure_built(Path(__file__).resolve().parents[1] / "fmus")  # not timed
 
-        print(f"model: {args.model}, powertrains: {','.join(wf.energy.powertrains)}, "
+        print(f"model: FMUs, powertrains: {','.join(wf.energy.powertrains)}, "
               f"vehicles_per_task: {wf.energy.vehicles_per_task}, cores: {os.cpu_count()}")
         rates = {}
         for n in [int(w) for w in args.workers.split(",")]:
-            wall_s, rows, compute_s = _one_run(src, workdir, n, wf, fmu_paths, runner)
+            wall_s, rows, compute_s = _one_run(src, workdir, n, wf)
             rates[n] = rows / wall_s
             vehicles = rows // len(wf.energy.powertrains)
             print(f"workers={n}: {vehicles} vehicles, {rows} evaluations in {wall_s:.2f} s -> "

@@ -26,7 +26,7 @@ from collections import Counter
 import numpy as np
 
 from pipeline.control.comm import PlanChannel
-from pipeline.control.mpc import MPCSettings, OSQPOptions, make_mpc
+from pipeline.control.mpc import MPCSettings, make_mpc
 from pipeline.control.stringsim import simulate_string, sinusoid
 
 TARGET_MEDIAN_US, TARGET_P99_US, TARGET_RATIO = 100.0, 1000.0, 10.0

@@ -302,12 +302,14 @@ class _Progress:
         if self.enabled and (now - self.last > 0.5 or self.tasks == self.n_tasks):
             self.last = now
             rate = self.evals / max(now - self.t0, 1e-9)
-            print(f"\renergy: {self.tasks}/{self.n_tasks} tasks, {self.evals}/{self.n_evals} "
-                  f"vehicle-powertrain evaluations, {rate:.0f}/s", end="", file=sys.stderr,
-                  flush=True)
+            # Rewrite one line in a terminal; one line per update in a log file.
+            tty = sys.stderr.isatty()
+            print(f"{chr(13) if tty else ''}energy: {self.tasks}/{self.n_tasks} tasks, "
+                  f"{self.evals}/{self.n_evals} vehicle-powertrain evaluations, {rate:.0f}/s",
+                  end="" if tty else "\n", file=sys.stderr, flush=True)
 
     def close(self) -> None:
-        if self.enabled and self.tasks:
+        if self.enabled and self.tasks and sys.stderr.isatty():
             print(file=sys.stderr, flush=True)
 
 

@@ -1,18 +1,14 @@
-"""Synthetic trajectory sets and a road-load test double, for tests and benchmarks.
+"""Synthetic trajectory sets, for tests and benchmarks of the energy stage.
 
 ``synthetic_scenario`` writes a ``trajectories/`` partition that looks like the traffic
 stage's output for a single-lane road (Poisson arrivals, per-driver desired speeds, slow speed
 oscillations and the odd stop-and-go dip), so the energy stage can be exercised and timed
-without SUMO. ``RoadLoadModel`` stands in for a powertrain FMU where the FMUs are not the thing
-under test: it computes tractive energy from the METHOD 6 road load and is configured by a
-small JSON file at the "FMU" path, so it is shipped to workers exactly like an FMU.
+without SUMO. The powertrains are always the real FMUs.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -78,44 +74,3 @@ def synthetic_scenario(out_dir: Path, scenario_id: str, n_vehicles: int, **kw) -
     table = synthetic_traces(n_vehicles, **kw)
     store.write_partition(Path(out_dir), "trajectories", scenario_id, table)
     return table
-
-
-def write_road_load_model(path: Path, powertrain: str, sleep_s: float = 0.0) -> Path:
-    """A JSON "FMU" for :class:`RoadLoadModel` (mass per METHOD 6; ``sleep_s`` per cycle lets
-    tests make tasks last long enough to kill a worker under them)."""
-    mass_kg = {"cv": 1868.0, "ev": 2110.0, "hev": 1938.0}[powertrain]
-    eff = {"cv": 0.25, "ev": 0.85, "hev": 0.35}[powertrain]
-    path = Path(path)
-    path.write_text(json.dumps({"powertrain": powertrain, "mass_kg": mass_kg, "cda_m2": 1.08,
-                                "crr": 0.009, "efficiency": eff, "sleep_s": sleep_s}))
-    return path
-
-
-class RoadLoadModel:
-    """Test double with the ``PowertrainFMU`` interface: tractive energy / a fixed efficiency.
-
-    CV and HEV burn gasoline (32 MJ/L), the EV draws from the battery; no regeneration.
-    """
-
-    def __init__(self, fmu_path):
-        self.p = json.loads(Path(fmu_path).read_text())
-
-    def run_cycle(self, speed_mps: np.ndarray, dt_s: float, warmup_s: float = 0.0) -> dict:
-        p = self.p
-        if p["sleep_s"]:
-            time.sleep(p["sleep_s"])
-        v = np.asarray(speed_mps, dtype=np.float64)[int(round(warmup_s / dt_s)):]
-        a = np.gradient(v, dt_s) if len(v) > 1 else np.zeros_like(v)
-        force_n = (p["mass_kg"] * a + p["mass_kg"] * _G_MPS2 * p["crr"]
-                   + 0.5 * _RHO_KGPM3 * p["cda_m2"] * v * v)
-        tractive_j = float(np.sum(np.maximum(force_n * v, 0.0)) * dt_s)
-        energy_mj = tractive_j / p["efficiency"] / 1e6
-        fuel_l = 0.0 if p["powertrain"] == "ev" else energy_mj / 32.0
-        kwh = energy_mj / 3.6 if p["powertrain"] == "ev" else 0.0
-        return {"distance_m": float(v.sum() * dt_s), "duration_s": len(v) * dt_s,
-                "fuel_l": fuel_l, "electricity_kwh": kwh, "soc_delta": 0.0,
-                "fuel_soc_corrected_l": fuel_l, "max_trace_error_mps": 0.0,
-                "energy_mj": energy_mj}
-
-    def close(self) -> None:
-        pass

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from pipeline import store
 from pipeline.config import Workflow
@@ -90,7 +91,7 @@ def write_manifest(wf: Workflow, out_dir: Path, stage: str) -> None:
 def collect_scenarios(out_dir: Path) -> pd.DataFrame:
     """Concatenate the per-scenario rows into ``scenarios.parquet`` and return them."""
     files = sorted((Path(out_dir) / "scenarios").glob("*.parquet"))
-    tables = [pa.parquet.read_table(f, schema=SCENARIO) for f in files]
+    tables = [pq.read_table(f, schema=SCENARIO) for f in files]
     table = pa.concat_tables(tables) if tables else SCENARIO.empty_table()
     store.write_table_atomic(table, Path(out_dir) / "scenarios.parquet")
     return table.to_pandas()
@@ -108,8 +109,6 @@ def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
     ``scenarios`` overrides the workflow's grid (used by travel-time normalisation). With
     ``scheduler`` the scenarios run as tasks on that dask distributed cluster (each in its own
     child process on the worker); the workers must see ``out_dir`` under the same path."""
-    import pyarrow.parquet  # noqa: F401  (makes pa.parquet available in collect_scenarios)
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     store.remove_stale_temporaries(out_dir)

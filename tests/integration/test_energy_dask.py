@@ -1,9 +1,8 @@
 """The energy stage on a real dask cluster: reconciliation, resume, a killed worker.
 
 A real ``dask scheduler`` and two ``dask worker`` processes (no nanny, so a killed worker stays
-dead) are started on 127.0.0.1 for the module. The powertrain model is the road-load test
-double (``pipeline.energy.synthetic.RoadLoadModel``), so these tests exercise the orchestration
-and do not depend on the FMUs; ``test_real_fmus`` runs the real ones when they are built.
+dead) are started on 127.0.0.1 for the module. The powertrain models are the real FMUs
+(``pipeline.fmus.ensure_built``); only the fault-injection test plugs in a failing model.
 """
 
 from __future__ import annotations
@@ -28,13 +27,12 @@ from pipeline.config import load_workflow
 from pipeline.energy import stage
 from pipeline.energy.cycle import CycleRules
 from pipeline.energy.stage import ChunkTask, evaluate_chunk, run_energy
-from pipeline.energy.synthetic import synthetic_traces, write_road_load_model
+from pipeline.energy.synthetic import synthetic_traces
 
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
 POWERTRAINS = ("cv", "ev", "hev")
-TEST_RUNNER = "pipeline.energy.synthetic:RoadLoadModel"
 
 
 def _free_port() -> int:
@@ -87,8 +85,10 @@ def cluster(tmp_path_factory):
                 p.wait(timeout=5)
 
 
-def _models(tmp: Path, sleep_s: float = 0.0) -> dict[str, Path]:
-    return {p: write_road_load_model(tmp / f"{p}.json", p, sleep_s) for p in POWERTRAINS}
+def _models() -> dict[str, Path]:
+    from pipeline.fmus import ensure_built
+
+    return ensure_built(REPO / "fmus")
 
 
 def _write_scenarios(out: Path, rows: list[dict]) -> None:
@@ -130,10 +130,10 @@ def test_evaluate_chunk_gives_every_vehicle_a_row_and_a_status(tmp_path):
     wf = load_workflow(None)
     table = _with_bad_vehicles(synthetic_traces(5, seed=3))
     store.write_partition(tmp_path, "trajectories", "s", table)
-    models = _models(tmp_path)
+    models = _models()
     ids = ("bad-gap", "bad-nan", "bad-neg", "bad-partial", "missing", "veh000000")
     task = ChunkTask(str(tmp_path), "s", ids, CycleRules.from_workflow(wf),
-                     tuple((p, str(models[p])) for p in POWERTRAINS), TEST_RUNNER)
+                     tuple((p, str(models[p])) for p in POWERTRAINS), stage.DEFAULT_RUNNER)
     out = evaluate_chunk(task).to_pandas()
     assert len(out) == len(ids) * 3
     status = out.groupby("vehicle_id")["status"].first()
@@ -164,7 +164,7 @@ class FlakyModel:
 def test_a_model_error_fails_only_its_rows(tmp_path):
     wf = load_workflow(None)
     store.write_partition(tmp_path, "trajectories", "s", synthetic_traces(3, seed=4))
-    models = _models(tmp_path)
+    models = _models()
     task = ChunkTask(str(tmp_path), "s", ("veh000000", "veh000001", "veh000002"),
                      CycleRules.from_workflow(wf),
                      tuple((p, str(models[p])) for p in POWERTRAINS), f"{__name__}:FlakyModel")
@@ -196,7 +196,7 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
                                 _scenario_row("f1800-p50", 1800.0, 0.5, warmup=130.0)])
 
     fleet = run_energy(wf, tmp_path, scheduler=addr, progress=False,
-                       fmu_paths=_models(tmp_path), runner=TEST_RUNNER)
+                       fmu_paths=_models())
 
     energy = store.read_dataset(tmp_path, "energy")
     for sid, n in counts.items():
@@ -224,7 +224,7 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
     counts["f1800-empty"] = 0
     mtimes = {s: store.partition_path(tmp_path, "energy", s).stat().st_mtime_ns for s in counts}
     again = run_energy(wf, tmp_path, scheduler=addr, progress=False,
-                       fmu_paths=_models(tmp_path), runner=TEST_RUNNER)
+                       fmu_paths=_models())
     assert {s: store.partition_path(tmp_path, "energy", s).stat().st_mtime_ns
             for s in counts} == mtimes
     pd.testing.assert_frame_equal(again, fleet)
@@ -234,7 +234,7 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
     later = mtimes["f1800-p50"] + 10**9
     os.utime(traj, ns=(later, later))
     run_energy(wf, tmp_path, scheduler=addr, progress=False,
-               fmu_paths=_models(tmp_path), runner=TEST_RUNNER)
+               fmu_paths=_models())
     now = {s: store.partition_path(tmp_path, "energy", s).stat().st_mtime_ns for s in counts}
     assert now["f1800-p0"] == mtimes["f1800-p0"] and now["f1800-p50"] != mtimes["f1800-p50"]
 
@@ -270,18 +270,18 @@ def test_killed_worker_loses_no_vehicles(cluster, tmp_path):
 
     addr, procs = cluster
     wf = load_workflow(None, ["energy.vehicles_per_task=6"])
-    n = {"a": 24, "b": 24, "c": 18}
+    n = {"a": 240, "b": 240, "c": 180}
     for k, (sid, nv) in enumerate(n.items()):
         store.write_partition(tmp_path, "trajectories", sid, synthetic_traces(nv, seed=10 + k))
-    # 20 ms per cycle: a task of 6 vehicles x 3 powertrains lasts about 0.4 s
-    models = _models(tmp_path, sleep_s=0.02)
+    # 110 tasks of 6 vehicles x 3 real FMU evaluations: long enough to kill a worker mid-run
+    models = _models()
 
     result, error = {}, []
 
     def run():
         try:
             result["fleet"] = run_energy(wf, tmp_path, scheduler=addr, progress=False,
-                                         fmu_paths=models, runner=TEST_RUNNER)
+                                         fmu_paths=models)
         except Exception as exc:  # surfaced by the assertion below
             error.append(exc)
 
