@@ -83,7 +83,7 @@ def _run(args) -> int:
 
 def _plot(args) -> int:
     from pipeline import store
-    from pipeline.report.plots import speed_figure, time_space_figure
+    from pipeline.report.plots import speed_figure, time_space_figure, trajectory_figure
 
     out = Path(args.out)
     ids = args.scenario or store.list_partitions(out, "trajectories")
@@ -95,7 +95,8 @@ def _plot(args) -> int:
             raise ConfigError(f"{out}: no scenario '{sid}'; known: {', '.join(sorted(known))}")
         a = time_space_figure(out, sid, out / "plots" / f"{sid}_timespace.png", args.window_s)
         b = speed_figure(out, sid, out / "plots" / f"{sid}_speed.png", args.window_s)
-        print(f"{a}\n{b}")
+        c = trajectory_figure(out, sid, out / "plots" / f"{sid}_trajectories.png", args.window_s)
+        print(f"{a}\n{b}\n{c}")
     return 0
 
 

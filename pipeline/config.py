@@ -84,8 +84,10 @@ class HumanConfig:
     desired_speed_below_mps: float = _f(10 * MPH_MPS, lo=0.0, hi=20.0,
                                         doc="desired speeds from limit - this ...")
     desired_speed_above_mps: float = _f(5 * MPH_MPS, lo=0.0, hi=20.0, doc="... to limit + this")
-    cc1_shift_s: float = _f(0.5, lo=0.0, hi=3.0, doc="lognormal shift of CC1")
-    cc1_log_mean: float = _f(-0.12, lo=-5.0, hi=3.0, doc="mu of ln(CC1 - shift)")
+    cc1_shift_s: float = _f(0.8, lo=0.0, hi=3.0,
+                            doc="lognormal shift of CC1 = the shortest desired headway; "
+                                "not below action_step_s (see _cross_checks)")
+    cc1_log_mean: float = _f(-0.5, lo=-5.0, hi=3.0, doc="mu of ln(CC1 - shift)")
     cc1_log_sigma: float = _f(0.45, lo=0.01, hi=3.0, doc="sigma of ln(CC1 - shift)")
     cc1_max_s: float = _f(4.0, lo=0.5, hi=10.0, doc="truncate the long tail (free flow)")
     cc0_m: float = _f(1.5, lo=0.0, hi=10.0)
@@ -279,6 +281,13 @@ def _cross_checks(wf: Workflow, where: str) -> None:
     if h.action_step_s and abs(h.action_step_s / r.step_s - round(h.action_step_s / r.step_s)) > 1e-9:
         raise ConfigError(f"{where}: 'humans.action_step_s' = {h.action_step_s} must be a "
                           f"multiple of road.step_s ({r.step_s})")
+    if h.action_step_s > h.cc1_shift_s + 1e-9:
+        # A driver who commits to an acceleration for action_step_s but wants to follow at a
+        # shorter time headway cannot avoid hitting a leader that brakes hard: kinematics,
+        # not behaviour. Found as W99 rear-end collisions in mixed runs at 2000 veh/h.
+        raise ConfigError(f"{where}: 'humans.cc1_shift_s' = {h.cc1_shift_s} is below "
+                          f"humans.action_step_s = {h.action_step_s}; the shortest desired "
+                          f"headway must be at least the reaction interval")
     n = wf.normalisation
     if n.speed_min_mps >= n.speed_max_mps:
         raise ConfigError(f"{where}: 'normalisation.speed_min_mps' must be < speed_max_mps")

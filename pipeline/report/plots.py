@@ -107,3 +107,33 @@ def speed_figure(out_dir: Path, scenario_id: str, path: Path,
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def trajectory_figure(out_dir: Path, scenario_id: str, path: Path,
+                      max_window_s: float | None = None) -> Path:
+    """Every vehicle's path in (time, position), coloured by speed. Slow-downs that travel
+    upstream show as red streaks sloping down, against the vehicles' upward paths; they are
+    easier to see here than in cell densities, which average over 50 m x 10 s."""
+    length_m, boundary_m, _, _ = _road_length(out_dir)
+    t0, t1 = _window(out_dir, scenario_id)
+    if max_window_s:
+        t1 = min(t1, t0 + max_window_s)
+    traj = store.read_partition(out_dir, "trajectories", scenario_id,
+                                columns=["time_s", "position_m", "speed_mps"])
+    traj = traj[(traj["time_s"] >= t0) & (traj["time_s"] <= t1)]
+    traj = traj.iloc[:: max(1, len(traj) // 400_000)]  # bounded point count, same look
+    fig, ax = plt.subplots(figsize=(10, 4.5), constrained_layout=True)
+    sc = ax.scatter(traj["time_s"], traj["position_m"] / 1000.0, c=traj["speed_mps"], s=0.2,
+                    cmap="RdYlGn", vmin=0.0, vmax=float(traj["speed_mps"].quantile(0.99)),
+                    rasterized=True)
+    for x in (boundary_m, length_m - boundary_m):
+        ax.axhline(x / 1000.0, color="k", lw=0.6, ls="--")
+    fig.colorbar(sc, ax=ax, label="speed (m/s)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("position (km)")
+    ax.set_title(scenario_id)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

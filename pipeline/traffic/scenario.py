@@ -18,6 +18,8 @@ import numpy as np
 from pipeline.config import Workflow
 
 LANE_ID = "road_0"
+CAV_INSERT_TYPE = "cav"  # every CAV enters under this type (see routes_xml)
+CAV_OWN_TYPE = "cav_sumo"  # SUMO's ACC / CACC type the baseline CAVs switch to
 EDGE_ID = "road"
 TRAFFIC_DIR = Path(__file__).resolve().parents[2] / "traffic"
 
@@ -177,18 +179,17 @@ def routes_xml(wf: Workflow, sc: Scenario, demand: Demand) -> str:
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>",
              f'    <route id="r" edges="{EDGE_ID}"/>']
     cav_factor = sc.cav_max_speed_mps / limit
-    if sc.cav_controller == "mpc":
-        # Externally driven: SUMO's model only decides insertion. W99 with VISSIM's default
-        # CC1 (0.9 s) lets a CAV enter as close as an attentive human would, so capacity is
-        # not capped by SUMO's insertion rule; once inserted the MPC owns the vehicle.
-        cav_model = dict(w99, cc1=0.9, minGap=h.cc0_m)
-    elif sc.cav_controller == "acc":
-        cav_model = dict(carFollowModel="ACC", tau=wf.cav.acc_tau_s, minGap=2.0)
-    elif sc.cav_controller == "cacc":
-        cav_model = dict(carFollowModel="CACC", tau=wf.cav.cacc_tau_s, minGap=2.0)
-    else:  # no CAVs in this scenario; the type is declared but unused
-        cav_model = dict(w99, cc1=0.9, minGap=h.cc0_m)
-    lines.append(f"    <vType {_attrs(id='cav', speedFactor=f'{cav_factor:.5f}', **common, **cav_model)}/>")
+    # Every CAV is inserted under one W99 type with VISSIM's default CC1 (0.9 s): it enters as
+    # close as an attentive human would, so no controller's capacity is capped by SUMO's
+    # insertion rule for its car-following model (SUMO's ACC inserted only ~60 % of a
+    # 2000 veh/h demand on its own). After insertion the MPC takes the vehicle over, and ACC /
+    # CACC CAVs are switched to their own type (sim.py), which then drives them.
+    insert_model = dict(w99, cc1=0.9, minGap=h.cc0_m)
+    lines.append(f"    <vType {_attrs(id=CAV_INSERT_TYPE, speedFactor=f'{cav_factor:.5f}', **common, **insert_model)}/>")
+    if sc.cav_controller in ("acc", "cacc"):
+        tau = wf.cav.acc_tau_s if sc.cav_controller == "acc" else wf.cav.cacc_tau_s
+        own = dict(carFollowModel=sc.cav_controller.upper(), tau=tau, minGap=2.0)
+        lines.append(f"    <vType {_attrs(id=CAV_OWN_TYPE, speedFactor=f'{cav_factor:.5f}', **common, **own)}/>")
     action = {"actionStepLength": h.action_step_s} if h.action_step_s > 0 else {}
     for vid, cav, v_des, cc1 in zip(demand.vehicle_id, demand.is_cav, demand.desired_speed_mps,
                                     demand.cc1_s):
@@ -198,7 +199,7 @@ def routes_xml(wf: Workflow, sc: Scenario, demand: Demand) -> str:
             f"    <vType {_attrs(id='t' + vid, speedFactor=f'{v_des / limit:.5f}', minGap=h.cc0_m, cc1=f'{cc1:.4f}', **common, **w99, **action)}/>"
         )
     for vid, cav, dep in zip(demand.vehicle_id, demand.is_cav, demand.depart_s):
-        vtype = "cav" if cav else "t" + vid
+        vtype = CAV_INSERT_TYPE if cav else "t" + vid
         lines.append(f'    <vehicle id="{vid}" type="{vtype}" route="r" depart="{dep:.1f}" '
                      f'departSpeed="desired" departLane="first"/>')
     lines.append("</routes>")

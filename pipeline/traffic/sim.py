@@ -129,6 +129,8 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
     warmup_end = np.inf
     horizon = scn.demand_horizon_s(wf) + 3600.0  # hard stop, in case nobody ever arrives
     steps = 0
+    switch_type = sc.cav_controller in ("acc", "cacc") and sc.penetration > 0
+    switched: set[str] = set()
 
     traci.start(scn.sumo_args(net, routes, wf, sc))
     try:
@@ -172,6 +174,12 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
                 for i in np.flatnonzero(gap < -1e-6):
                     collisions.add((ids[i], ids[i + 1], t))
 
+            if switch_type:
+                for i in range(n):
+                    vid = ids[i]
+                    if is_cav[vid] and vid not in switched:
+                        veh.setType(vid, scn.CAV_OWN_TYPE)
+                        switched.add(vid)
             if factory is not None:
                 t_c = time.perf_counter()
                 # Downstream first, so each CAV's plan is broadcast before its follower reads

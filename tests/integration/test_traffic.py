@@ -101,3 +101,23 @@ def test_killed_run_resumes_without_loss_or_duplicates(tmp_path):
     sa = pq.read_table(out / "scenarios.parquet").to_pandas().drop(columns="wall_time_s")
     sb = pq.read_table(ref / "scenarios.parquet").to_pandas().drop(columns="wall_time_s")
     pd.testing.assert_frame_equal(sa, sb)
+
+
+def test_sumo_baseline_cavs_switch_to_their_own_model(tmp_path):
+    """ACC and CACC CAVs enter under the common insertion type and then drive with their own
+    SUMO model: the two baselines must produce different traffic, without collisions."""
+    wf = load_workflow(ROOT / "workflows" / "smoke.toml",
+                       ["study.flows_vph=[1800]", "study.penetrations=[0.5]",
+                        "study.duration_s=150", 'study.cav_controllers=["acc","cacc"]'])
+    table = run_traffic(wf, tmp_path, progress=False).set_index("scenario_id")
+    assert (table["collisions"] == 0).all()
+    traj = store.read_dataset(tmp_path, "trajectories",
+                              columns=["scenario_id", "vehicle_id", "time_s", "speed_mps",
+                                       "driver", "controller"])
+    cav = traj[traj["driver"] == "cav"]
+    assert set(cav["controller"]) == {"acc", "cacc"}
+    acc = cav[cav["scenario_id"] == "f1800_p050_s1_acc"].set_index(["vehicle_id", "time_s"])
+    cacc = cav[cav["scenario_id"] == "f1800_p050_s1_cacc"].set_index(["vehicle_id", "time_s"])
+    common = acc.index.intersection(cacc.index)
+    assert len(common) > 1000
+    assert (acc.loc[common, "speed_mps"] - cacc.loc[common, "speed_mps"]).abs().max() > 0.5
