@@ -7,7 +7,8 @@ within ``normalisation.tolerance`` of the all-human run at the same flow and see
 
 Search. Travel time through a fixed distance scales roughly like 1 / speed, so the first step
 from the default speed v0 with relative travel-time change c0 is ``v1 = v0 (1 + c0)``; later
-steps are secant steps on (speed, change) and bisection once the root is bracketed, all clipped
+steps are secant steps on (speed, change), limited to twice the current relative change (at most
+15 %) because travel times are noisy, and regula falsi once the root is bracketed, all clipped
 to ``[speed_min_mps, speed_max_mps]``. Each iteration runs every unconverged scenario of the
 grid as one parallel batch. Every trial run is kept in ``DIR/normalisation/`` (its own
 trajectories and scenario rows), so an interrupted search resumes from the trials already run;
@@ -41,6 +42,9 @@ NORMALISATION_SCHEMA = pa.schema([
 ])
 
 
+MAX_STEP = 0.15  # largest relative speed change per unbracketed search step
+
+
 @dataclasses.dataclass(frozen=True)
 class Trial(Scenario):
     """A normalisation trial: a grid scenario at a candidate CAV speed (speed in the id)."""
@@ -69,6 +73,12 @@ def _next_speed(history: list[tuple[float, float]], lo: float, hi: float) -> flo
         nxt = v1 - c1 * (v1 - v0) / (c1 - c0)
     else:
         nxt = v * (1.0 + c)
+    if not (below and above):
+        # Trust region: a secant through two noisy travel times (stochastic traffic) can jump
+        # far (seen: 23.7 -> 17.3 m/s for a 1 % change); no step moves more than the
+        # travel-time error that motivates it, and never more than MAX_STEP.
+        limit = v * min(MAX_STEP, max(2.0 * abs(c), 0.01))
+        nxt = min(max(nxt, v - limit), v + limit)
     return float(min(max(nxt, lo), hi))
 
 

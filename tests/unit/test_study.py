@@ -27,3 +27,9 @@ def test_trial_id_carries_speed_grid_id_does_not():
     tr = Trial(2000.0, 0.3, 1, "mpc", 23.1)
     assert sc.scenario_id == "f2000_p030_s1_mpc"
     assert tr.scenario_id == "f2000_p030_s1_mpc_v23.100"
+
+
+def test_noisy_secant_step_is_limited():
+    # two nearly equal changes would send the secant far away; the step stays near 2 x 2 %
+    nxt = _next_speed([(24.6, -0.020), (23.7, -0.019)], 10, 40)
+    assert 23.7 * 0.96 - 1e-9 <= nxt < 23.7
