@@ -292,3 +292,17 @@ def test_capability_map_covers_mpc_bounds(fmu_paths, tmp_path):
     assert {"speed_mps", "gear_1_mps2", "gear_8_mps2", "max_accel_mps2", "mpc_bound_mps2"} <= set(df.columns)
     assert (df["margin_mps2"] > 0).all(), df.loc[df["margin_mps2"] <= 0, "speed_mps"].tolist()
     assert df["gear_1_mps2"].isna().any() and df["gear_8_mps2"].isna().any()
+
+
+def test_ev_and_hev_capability_against_the_common_bound(fmu_paths):
+    """All vehicles share one capability in traffic (METHOD 2). The EV meets the MPC bound at
+    every speed; the HEV meets it at launch and, power-limited by its 82 kW engine (engine
+    speed capped by MG1's), falls at most 0.6 m/s^2 short in mid speeds (documented)."""
+    from pipeline.energy.capability import capability_table
+
+    df = capability_table(np.arange(0.0, 36.0, 0.5), fmu_dir=fmu_paths["cv"].parent)
+    ev_margin = df["ev_max_accel_mps2"] - df["mpc_bound_mps2"]
+    hev_margin = df["hev_max_accel_mps2"] - df["mpc_bound_mps2"]
+    assert (ev_margin > 0).all(), df.loc[ev_margin <= 0, "speed_mps"].tolist()
+    assert (hev_margin[df["speed_mps"] < 6.0] > 0).all()
+    assert hev_margin.min() > -0.6
