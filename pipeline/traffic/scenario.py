@@ -8,7 +8,6 @@ parameters cannot be changed at run time, so each human gets a vehicle type of t
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -125,11 +124,6 @@ def accel_profile(wf: Workflow) -> tuple[list[float], list[float]]:
     return speeds, accels
 
 
-def max_accel_mps2(wf: Workflow, speed_mps: float) -> float:
-    v = wf.vehicle
-    return min(v.accel_b1 + v.accel_m1 * speed_mps, v.accel_b2 + v.accel_m2 * speed_mps)
-
-
 def network_xml(length_m: float, speed_limit_mps: float) -> str:
     """A straight, flat, single-lane road between two dead ends (SUMO ``net.xml``).
 
@@ -222,6 +216,3 @@ def sumo_args(net: Path, routes: Path, wf: Workflow, sc: Scenario) -> list[str]:
         "--max-depart-delay", "-1",
     ]
 
-
-def stopping_distance_m(speed_mps: float, decel_mps2: float) -> float:
-    return speed_mps * speed_mps / (2.0 * decel_mps2) if decel_mps2 > 0 else math.inf

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -47,7 +47,6 @@ class RunResult:
     wall_time_s: float
     steps: int
     controller_time_s: float = 0.0
-    extra: dict = field(default_factory=dict)
 
 
 class _Columns:
@@ -104,8 +103,7 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
     factory, channel = _make_controllers(wf, sc, rng)
     if controller_factory is not None:
         factory = controller_factory
-    own_tmp = work_dir is None
-    tmp = tempfile.TemporaryDirectory(prefix="pipeline-sumo-") if own_tmp else None
+    tmp = tempfile.TemporaryDirectory(prefix="pipeline-sumo-") if work_dir is None else None
     wdir = Path(tmp.name if tmp else work_dir)
     wdir.mkdir(parents=True, exist_ok=True)
     net = scn.network_path(wf, wdir)
@@ -129,8 +127,8 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
     warmup_end = np.inf
     horizon = scn.demand_horizon_s(wf) + 3600.0  # hard stop, in case nobody ever arrives
     steps = 0
-    switch_type = sc.cav_controller in ("acc", "cacc") and sc.penetration > 0
-    switched: set[str] = set()
+    # ACC / CACC CAVs enter under the common insertion type, then drive with their own model.
+    switch_type = sc.cav_controller in ("acc", "cacc")
 
     traci.start(scn.sumo_args(net, routes, wf, sc))
     try:
@@ -140,6 +138,8 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
             t = round(traci.simulation.getTime(), 6)
             for vid in traci.simulation.getDepartedIDList():
                 depart[vid] = t
+                if switch_type and is_cav[vid]:
+                    traci.vehicle.setType(vid, scn.CAV_OWN_TYPE)
             for vid in traci.simulation.getArrivedIDList():
                 arrive[vid] = t
                 controllers.pop(vid, None)
@@ -174,12 +174,6 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
                 for i in np.flatnonzero(gap < -1e-6):
                     collisions.add((ids[i], ids[i + 1], t))
 
-            if switch_type:
-                for i in range(n):
-                    vid = ids[i]
-                    if is_cav[vid] and vid not in switched:
-                        veh.setType(vid, scn.CAV_OWN_TYPE)
-                        switched.add(vid)
             if factory is not None:
                 t_c = time.perf_counter()
                 # Downstream first, so each CAV's plan is broadcast before its follower reads
