@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -112,8 +113,15 @@ def _fmus(args) -> int:
     return 0
 
 
+def _terminate_as_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # A scheduler's or user's SIGTERM stops a run the way Ctrl-C does: workers are stopped
+    # and finished work is kept for the resume.
+    signal.signal(signal.SIGTERM, _terminate_as_interrupt)
     try:
         if args.cmd == "run":
             return _run(args)

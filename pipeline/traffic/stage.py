@@ -156,8 +156,13 @@ def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
                                  f"collisions {row['collisions']}, {row['wall_time_s']:.1f} s"
                                  f"  (elapsed {el:.0f} s, eta {eta:.0f} s)")
             except BaseException:
+                # Interrupted (Ctrl-C, SIGTERM) or a scenario failed: stop the running SUMO
+                # processes too, or they would finish (and write) after we return. Their
+                # partial work is never visible: partitions appear only complete.
                 for f in futures:
                     f.cancel()
+                for proc in list(getattr(pool, "_processes", {}).values()):
+                    proc.terminate()
                 raise
     table = collect_scenarios(out_dir)
     ids = {sc.scenario_id for sc in grid}

@@ -121,3 +121,28 @@ def test_sumo_baseline_cavs_switch_to_their_own_model(tmp_path):
     common = acc.index.intersection(cacc.index)
     assert len(common) > 1000
     assert (acc.loc[common, "speed_mps"] - cacc.loc[common, "speed_mps"]).abs().max() > 0.5
+
+
+def test_sigterm_stops_the_workers_and_keeps_finished_work(tmp_path):
+    """SIGTERM to the CLI ends it with the interrupt exit code and leaves no SUMO worker
+    running (an orphan would keep simulating and writing after the user stopped the run)."""
+    import psutil
+
+    args = [sys.executable, "-m", "pipeline.cli", "run", "traffic", "-w",
+            str(ROOT / "workflows" / "smoke.toml"), "--workers", "2", "-q",
+            "--set", "study.flows_vph=[1000,1400,1800,2000]", "--set", "study.penetrations=[0.0]",
+            "--set", "study.duration_s=600", "--out", str(tmp_path)]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    parent = psutil.Process(proc.pid)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(parent.children(recursive=True)) < 2:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    children = parent.children(recursive=True)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "resume" in err
+    gone, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, [p.pid for p in alive]
+    assert not list(tmp_path.rglob("*.tmp"))
