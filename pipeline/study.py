@@ -9,7 +9,10 @@ Search. Travel time through a fixed distance scales roughly like 1 / speed, so t
 from the default speed v0 with relative travel-time change c0 is ``v1 = v0 (1 + c0)``; later
 steps are secant steps on (speed, change), limited to twice the current relative change (at most
 15 %) because travel times are noisy, and regula falsi once the root is bracketed, all clipped
-to ``[speed_min_mps, speed_max_mps]``. Each iteration runs every unconverged scenario of the
+to ``[speed_min_mps, speed_max_mps]``. The search stops early when two trials show that the
+fleet's travel time does not respond to the CAV speed (on one lane at mid penetrations the CAVs
+are held by slower humans ahead: measured +5.2 % at both 24.6 and 25.9 m/s at 30 % CAVs,
+2000 veh/h), and says so. Each iteration runs every unconverged scenario of the
 grid as one parallel batch. Every trial run is kept in ``DIR/normalisation/`` (its own
 trajectories and scenario rows), so an interrupted search resumes from the trials already run;
 the accepted trial of each grid point is then copied into the main dataset under its grid
@@ -43,6 +46,19 @@ NORMALISATION_SCHEMA = pa.schema([
 
 
 MAX_STEP = 0.15  # largest relative speed change per unbracketed search step
+# A trial pair whose travel-time change moved by less than this share of what 1/speed scaling
+# predicts means the CAV speed does not govern the fleet's travel time (single lane: CAVs are
+# held by slower humans ahead); further trials would only chase noise.
+INSENSITIVE_SHARE = 0.2
+
+
+def _insensitive(history: list[tuple[float, float]]) -> bool:
+    """Whether the last two trials show travel time not responding to the CAV speed."""
+    if len(history) < 2:
+        return False
+    (v0, c0), (v1, c1) = history[-2], history[-1]
+    predicted = abs((1.0 + c0) * (v0 / v1 - 1.0))  # T ~ 1 / v
+    return predicted > 0 and abs(c1 - c0) < INSENSITIVE_SHARE * predicted
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,7 +149,7 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
             change = table.loc[tr.scenario_id, "mean_travel_time_s"] / t_ref[(sc.flow_vph, sc.seed)] - 1
             history[sid].append((tr.cav_max_speed_mps, float(change)))
             trials[sid].append(tr)
-            if abs(change) <= n.tolerance:
+            if abs(change) <= n.tolerance or _insensitive(history[sid]):
                 continue
             nxt = _next_speed(history[sid], n.speed_min_mps, n.speed_max_mps)
             if any(abs(nxt - v) < 1e-3 for v, _ in history[sid]):
@@ -148,11 +164,16 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
         k = min(range(len(history[sid])), key=lambda i: abs(history[sid][i][1]))
         best_v, best_c = history[sid][k]
         ok = abs(best_c) <= n.tolerance
-        note = "" if ok else (
-            f"closest {best_c:+.1%} after {len(history[sid])} trial(s); "
-            + ("speed bound reached" if best_v in (n.speed_min_mps, n.speed_max_mps)
-               or any(v in (n.speed_min_mps, n.speed_max_mps) for v, _ in history[sid])
-               else "iteration limit reached or travel time insensitive to CAV speed"))
+        if ok:
+            note = ""
+        elif _insensitive(history[sid]):
+            note = (f"closest {best_c:+.1%} after {len(history[sid])} trial(s); the fleet's "
+                    "travel time does not respond to the CAV speed (CAVs held by slower "
+                    "vehicles ahead on the single lane)")
+        elif any(v in (n.speed_min_mps, n.speed_max_mps) for v, _ in history[sid]):
+            note = f"closest {best_c:+.1%} after {len(history[sid])} trial(s); speed bound reached"
+        else:
+            note = f"closest {best_c:+.1%} after {len(history[sid])} trial(s); iteration limit"
         _copy_accepted(search_dir, out_dir, trials[sid][k], sid)
         t_ref_s = t_ref[(sc.flow_vph, sc.seed)]
         rows.append({"scenario_id": sid, "flow_vph": sc.flow_vph, "penetration": sc.penetration,

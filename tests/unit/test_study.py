@@ -33,3 +33,13 @@ def test_noisy_secant_step_is_limited():
     # two nearly equal changes would send the secant far away; the step stays near 2 x 2 %
     nxt = _next_speed([(24.6, -0.020), (23.7, -0.019)], 10, 40)
     assert 23.7 * 0.96 - 1e-9 <= nxt < 23.7
+
+
+def test_search_recognises_a_travel_time_that_ignores_the_cav_speed():
+    from pipeline.study import _insensitive
+
+    # measured at 30 % CAVs, 2000 veh/h, 1 h: +5.20 % at 24.59 m/s, +5.24 % at 25.87 m/s
+    assert _insensitive([(24.587, 0.0520), (25.865, 0.0524)])
+    # a response close to 1/v scaling is sensitive
+    assert not _insensitive([(24.587, 0.05), (25.865, 0.0)])
+    assert not _insensitive([(24.587, 0.05)])
