@@ -84,6 +84,10 @@ def _require(ok: bool, where: str, message: str) -> None:
         raise ValueError(f"{where}: {message}")
 
 
+# Over-speeds up to this are treated as being at v_max (see MPCController.step).
+OVERSPEED_TOL_MPS = 0.01
+
+
 @dataclass(frozen=True, slots=True)
 class ModeParameters:
     """One column of the parameter table of METHOD 3.6, plus the PV uncertainty sigma_A (3.5)."""
@@ -760,6 +764,12 @@ class MPCController:
         v0 = float(ego.speed_mps)
         a0 = float(ego.accel_mps2)
         v_max = float(desired_speed_mps)
+        if v_max < v0 <= v_max + OVERSPEED_TOL_MPS:
+            # A hair above v_max (SUMO's rounding of the desired speed at insertion) is v_max:
+            # the over-speed relief QP below needs thousands of OSQP iterations (measured:
+            # 4150, i.e. max_iter, for v0 = v_max + 0.0008 m/s); larger over-speeds still take
+            # that path and remain slow (a known limit).
+            v_max = v0
         if leader is None:
             mode = "free"
         elif (s.connected_enabled and leader.is_cav and leader.plan is not None

@@ -179,11 +179,12 @@ def routes_xml(wf: Workflow, sc: Scenario, demand: Demand) -> str:
     # 2000 veh/h demand on its own). After insertion the MPC takes the vehicle over, and ACC /
     # CACC CAVs are switched to their own type (sim.py), which then drives them.
     insert_model = dict(w99, cc1=0.9, minGap=h.cc0_m)
-    lines.append(f"    <vType {_attrs(id=CAV_INSERT_TYPE, speedFactor=f'{cav_factor:.5f}', **common, **insert_model)}/>")
+    # Full precision: a rounded factor would insert CAVs a hair above their v_max.
+    lines.append(f"    <vType {_attrs(id=CAV_INSERT_TYPE, speedFactor=repr(cav_factor), **common, **insert_model)}/>")
     if sc.cav_controller in ("acc", "cacc"):
         tau = wf.cav.acc_tau_s if sc.cav_controller == "acc" else wf.cav.cacc_tau_s
         own = dict(carFollowModel=sc.cav_controller.upper(), tau=tau, minGap=2.0)
-        lines.append(f"    <vType {_attrs(id=CAV_OWN_TYPE, speedFactor=f'{cav_factor:.5f}', **common, **own)}/>")
+        lines.append(f"    <vType {_attrs(id=CAV_OWN_TYPE, speedFactor=repr(cav_factor), **common, **own)}/>")
     action = {"actionStepLength": h.action_step_s} if h.action_step_s > 0 else {}
     for vid, cav, v_des, cc1 in zip(demand.vehicle_id, demand.is_cav, demand.desired_speed_mps,
                                     demand.cc1_s):

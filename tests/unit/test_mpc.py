@@ -301,3 +301,16 @@ def test_diagnostics_recorded():
     out = make_mpc(S, "ego").step(0.0, VehicleState(0.0, 20.0, 0.0), leader_at(30.0, 20.0), 25.0)
     assert out.qp_solve_us > 0 and out.qp_iterations > 0 and out.slack_active in (True, False)
     assert out.plan.position_m.shape == (S.anticipative.horizon_stages + 1,)
+
+
+def test_a_hair_above_v_max_solves_quickly():
+    """SUMO inserts a CAV at its desired speed, which rounding can put a hair above v_max;
+    that once took OSQP to max_iter and the emergency fallback on every such step."""
+    from pipeline.control.base import VehicleState
+    from pipeline.control.mpc import MPCSettings, make_mpc
+
+    c = make_mpc(MPCSettings(), "x")
+    v0, v_max = 20.32377952, 20.323
+    outs = [c.step(0.1 * k, VehicleState(v0 * 0.1 * k, v0, 0.0), None, v_max) for k in range(5)]
+    assert all(o.qp_status == "solved" for o in outs), [o.qp_status for o in outs]
+    assert max(o.qp_iterations for o in outs) < 100
