@@ -29,13 +29,7 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
     m->c_fe = p->motor_loss_iron;
     m->c_w = p->motor_loss_windage;
     machine_calibrate(m, p->motor_peak_efficiency);
-    Battery *b = &s->battery;
-    b->capacity_as = p->battery_capacity_ah * 3600.0;
-    b->voc_soc0_v = p->battery_voc_soc0_v;
-    b->voc_soc1_v = p->battery_voc_soc1_v;
-    b->resistance_ohm = p->battery_resistance_ohm;
-    b->power_discharge_max_w = p->battery_power_discharge_max_w;
-    b->power_charge_max_w = p->battery_power_charge_max_w;
+    s->battery = battery_from_params(p);
     return 0;
 }
 

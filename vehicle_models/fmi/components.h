@@ -34,6 +34,14 @@ typedef struct {
     double brake_force_max_n;    /* service brake limit (positive number) */
 } Road;
 
+/* Traction battery from the battery_* fields (the EV's and HEV's parameters.toml). */
+#define battery_from_params(p) ((Battery){                                                  \
+    .capacity_as = (p)->battery_capacity_ah * 3600.0,                                        \
+    .voc_soc0_v = (p)->battery_voc_soc0_v, .voc_soc1_v = (p)->battery_voc_soc1_v,            \
+    .resistance_ohm = (p)->battery_resistance_ohm,                                           \
+    .power_discharge_max_w = (p)->battery_power_discharge_max_w,                             \
+    .power_charge_max_w = (p)->battery_power_charge_max_w})
+
 /* Engine geometry and friction (bar in the parameter files, Pa here), for the models that have
  * an engine; the speed table must already be in e->speed_radps. */
 #define engine_friction_from_params(e, p) do {                                              \

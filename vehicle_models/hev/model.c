@@ -142,13 +142,7 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
     machine_calibrate(m, p->machine_peak_efficiency);
     s->w_g_max = g->speed_max_radps;
 
-    Battery *b = &s->battery;
-    b->capacity_as = p->battery_capacity_ah * 3600.0;
-    b->voc_soc0_v = p->battery_voc_soc0_v;
-    b->voc_soc1_v = p->battery_voc_soc1_v;
-    b->resistance_ohm = p->battery_resistance_ohm;
-    b->power_discharge_max_w = p->battery_power_discharge_max_w;
-    b->power_charge_max_w = p->battery_power_charge_max_w;
+    s->battery = battery_from_params(p);
 
     /* Optimal operating line: for each engine power, the speed with the lowest fuel power. */
     s->ool_dp_w = s->p_e_max_w / HEV_OOL_N;
