@@ -18,10 +18,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
+from pipeline.errors import InputError
+
 MPH_MPS = 0.44704
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A workflow file (or override) is invalid; the message names file, key and rule."""
 
 

@@ -1,0 +1,58 @@
+"""The pipeline's exit codes and error types: one place, so the CLI, the stages and the README agree.
+
+A run ends with exactly one of these codes. ``OK`` is only returned when every row written is
+``ok`` or excluded by a documented rule (see ``pipeline/energy/cycle.py``); any doubt about a
+result is a non-zero code.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+
+class ExitCode(IntEnum):
+    OK = 0
+    #: Unexpected internal error (a bug): a traceback is printed with ``--debug``.
+    INTERNAL = 1
+    #: Bad input (workflow file, override, CLI flag, output folder, input data): nothing was written.
+    INPUT = 2
+    #: The run finished, but some rows are ``failed: ...``; what succeeded was written.
+    ROWS_FAILED = 3
+    #: An FMU failed its load / reference-cycle check; nothing was evaluated.
+    FMU_CHECK = 4
+    #: Existing results in ``--out`` were made under other settings (stale); nothing was written.
+    STALE = 5
+    #: Another run holds the output folder's lock.
+    LOCKED = 6
+    #: Interrupted (Ctrl-C / SIGTERM); finished work is kept for the resume.
+    INTERRUPTED = 130
+
+
+class PipelineError(RuntimeError):
+    """An error the user can act on: printed as one line, mapped to ``exit_code``."""
+
+    exit_code: ExitCode = ExitCode.INTERNAL
+
+
+class InputError(PipelineError, ValueError):
+    """Bad input (file, key, flag, data): the message names it and says what is allowed."""
+
+    exit_code = ExitCode.INPUT
+
+
+class StaleError(PipelineError):
+    """Results in the output folder were made under other settings than this run's."""
+
+    exit_code = ExitCode.STALE
+
+
+class LockedError(PipelineError):
+    """The output folder is in use by another run."""
+
+    exit_code = ExitCode.LOCKED
+
+
+class FmuCheckError(PipelineError):
+    """An FMU does not load or does not reproduce its reference results."""
+
+    exit_code = ExitCode.FMU_CHECK
