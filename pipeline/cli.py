@@ -1,13 +1,50 @@
-"""``pipeline``: thin command line over the stages (parse, load config, call a stage)."""
+"""``pipeline``: thin command line over the stages (parse, load config, call a stage).
+
+Every run ends with one of the exit codes of :class:`pipeline.errors.ExitCode` (table in the
+README); an error is one line on stderr, a traceback only with ``--debug``.
+"""
 
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 from pathlib import Path
 
 from pipeline.config import ConfigError, Workflow, load_workflow
+from pipeline.errors import ExitCode, InputError, PipelineError
+
+# dask's address schemes; a scheduler address is scheme://host:port
+_SCHEDULER_RE = re.compile(r"^(tcp|tls|ucx|ws|wss)://[^\s:/]+:(\d{1,5})$")
+SCHEDULER_TIMEOUT_S = 5
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a usage error in one line (exit code INPUT)."""
+
+    def error(self, message: str):
+        print(f"error: {self.prog}: {message} (see --help)", file=sys.stderr)
+        sys.exit(ExitCode.INPUT)
+
+
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--workers {text!r}: expected a whole number >= 1")
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--workers {n}: expected a whole number >= 1 "
+                                         f"(omit it for one per core)")
+    return n
+
+
+def _scheduler(text: str) -> str:
+    m = _SCHEDULER_RE.match(text)
+    if not m or not 1 <= int(m.group(2)) <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"--scheduler {text!r}: expected a dask scheduler address like tcp://host:8786")
+    return text
 
 
 def _workflow_args(p: argparse.ArgumentParser) -> None:
@@ -15,26 +52,32 @@ def _workflow_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", "-o", help="output folder (default: the workflow's study.out)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a workflow value, e.g. --set study.flows_vph=[1000,2000]")
-    p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")
+    p.add_argument("--workers", type=_workers,
+                   help="parallel processes, >= 1 (default: one per core)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress display")
+    p.add_argument("--rerun-stale", action="store_true",
+                   help="recompute the stored partitions made under other settings (default: "
+                        "stop and say what changed)")
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="pipeline", description=__doc__)
-    sub = ap.add_subparsers(dest="cmd", required=True)
+    ap = _Parser(prog="pipeline", description=__doc__)
+    ap.add_argument("--debug", action="store_true", help="print tracebacks of errors")
+    sub = ap.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="run a stage of the study")
-    rsub = run.add_subparsers(dest="stage", required=True)
+    rsub = run.add_subparsers(dest="stage", required=True, parser_class=_Parser)
     for name, hlp in (("traffic", "SUMO runs -> trajectories/, scenarios.parquet"),
                       ("energy", "trajectories -> energy/, fleet.parquet (dask)"),
                       ("study", "traffic, energy and report in one go, resumable")):
         e = rsub.add_parser(name, help=hlp)
         _workflow_args(e)
-        e.add_argument("--scheduler", help="address of a dask distributed scheduler "
-                                           "(default: a local cluster)")
+        e.add_argument("--scheduler", type=_scheduler,
+                       help="address of a dask distributed scheduler, tcp://host:port "
+                            "(default: a local cluster)")
 
     f = sub.add_parser("fmus", help="powertrain FMUs")
-    fsub = f.add_subparsers(dest="fmu_cmd", required=True)
+    fsub = f.add_subparsers(dest="fmu_cmd", required=True, parser_class=_Parser)
     b = fsub.add_parser("build", help="compile vehicle_models/* into fmus/*.fmu and validate")
     b.add_argument("--dest", default="fmus", help="output folder (default: fmus)")
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
@@ -53,17 +96,62 @@ def _parser() -> argparse.ArgumentParser:
 
 def _load(args) -> tuple[Workflow, Path]:
     wf = load_workflow(args.workflow, args.overrides)
-    return wf, Path(args.out or wf.study.out)
+    out = args.out if args.out is not None else wf.study.out
+    if not str(out).strip():
+        raise InputError("--out: empty output folder name; give a folder, e.g. --out runs/x")
+    return wf, Path(out).expanduser()
+
+
+def _probe_scheduler(address: str) -> None:
+    """Fail in seconds, with one line, when the scheduler cannot be reached (before anything
+    is written); dask would wait 30 s and then raise a long traceback."""
+    from distributed import Client
+
+    try:
+        with Client(address, timeout=SCHEDULER_TIMEOUT_S):
+            pass
+    except (OSError, TimeoutError) as e:
+        raise InputError(f"--scheduler {address}: no dask scheduler answered within "
+                         f"{SCHEDULER_TIMEOUT_S} s ({type(e).__name__}); start one "
+                         f"(`dask scheduler`) or omit --scheduler for a local cluster") from None
+
+
+def _rows_outcome(out: Path) -> int:
+    """ROWS_FAILED when a stored row is failed (energy) or a scenario had collisions."""
+    import pyarrow.parquet as pq
+
+    from pipeline import store
+
+    code = ExitCode.OK
+    scen = out / "scenarios.parquet"
+    if scen.exists():
+        n_coll = sum(c or 0 for c in store.read_table(scen, columns=["collisions"])
+                     .column("collisions").to_pylist())
+        if n_coll:
+            print(f"traffic: {n_coll} collision(s) in {scen} (METHOD: none allowed): "
+                  f"results are not trustworthy", file=sys.stderr)
+            code = ExitCode.ROWS_FAILED
+    fleet = out / "fleet.parquet"
+    if fleet.exists() and "n_failed" in pq.read_schema(fleet).names:
+        n_failed = sum(store.read_table(fleet, columns=["n_failed"]).column("n_failed")
+                       .to_pylist())
+        if n_failed:
+            print(f"energy: {n_failed} vehicle-powertrain row(s) failed (status column of "
+                  f"{out / 'energy'}); what succeeded was written", file=sys.stderr)
+            code = ExitCode.ROWS_FAILED
+    return code
 
 
 def _run(args) -> int:
     wf, out = _load(args)
+    if args.scheduler:
+        _probe_scheduler(args.scheduler)
     progress = not args.quiet
     if args.stage == "traffic":
         from pipeline.traffic.stage import run_traffic
 
         table = run_traffic(wf, out, workers=args.workers, progress=progress,
-                            scheduler=args.scheduler)
+                            scheduler=args.scheduler, rerun_stale=args.rerun_stale)
         print(table[["scenario_id", "supported_flow_vph", "mean_travel_time_s",
                      "collisions"]].to_string(index=False))
         print(f"wrote {out}/trajectories/ and {out}/scenarios.parquet")
@@ -71,15 +159,15 @@ def _run(args) -> int:
         from pipeline.energy.stage import run_energy
 
         fleet = run_energy(wf, out, scheduler=args.scheduler, workers=args.workers,
-                           progress=progress)
+                           progress=progress, rerun_stale=args.rerun_stale)
         print(f"wrote {out}/energy/ and {out}/fleet.parquet ({len(fleet)} rows)")
     else:
         from pipeline.study import run_study
 
         index = run_study(wf, out, scheduler=args.scheduler, workers=args.workers,
-                          progress=progress)
+                          progress=progress, rerun_stale=args.rerun_stale)
         print(f"report: {index}")
-    return 0
+    return _rows_outcome(out)
 
 
 def _plot(args) -> int:
@@ -119,7 +207,7 @@ def _terminate_as_interrupt(signum, frame):
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    # A scheduler's or user's SIGTERM stops a run the way Ctrl-C does: workers are stopped
+    # A scheduler's or user's SIGTERM stops a run like Ctrl-C does: workers are stopped
     # and finished work is kept for the resume.
     signal.signal(signal.SIGTERM, _terminate_as_interrupt)
     try:
@@ -130,21 +218,43 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "fmus":
             return _fmus(args)
         if args.cmd == "report":
+            from pipeline import store
             from pipeline.report.report import write_report
+            from pipeline.study import record_report
 
-            print(write_report(Path(args.out)))
-            return 0
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+            out = store.resolve_out(args.out, create=False)
+            with store.output_lock(out):
+                print(write_report(out))
+                record_report(out)
+            return ExitCode.OK
     except KeyboardInterrupt:
         print("\ninterrupted: finished work is kept; run the same command again to resume",
               file=sys.stderr)
-        return 130
-    return 1
+        return ExitCode.INTERRUPTED
+    except Exception as e:  # noqa: BLE001 - every error ends as one line and an exit code
+        if args.debug:
+            import traceback
+
+            traceback.print_exc()
+        return _report_error(e, args.debug)
+    return ExitCode.INTERNAL
+
+
+def _report_error(e: BaseException, debug: bool) -> int:
+    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    if isinstance(e, PipelineError):
+        print(f"error: {first}", file=sys.stderr)
+        return e.exit_code
+    if isinstance(e, FileNotFoundError):  # a missing input file or dataset
+        print(f"error: {first}", file=sys.stderr)
+        return ExitCode.INPUT
+    if isinstance(e, PermissionError):
+        print(f"error: {e.filename or ''}: permission denied ({first}); fix the permissions "
+              f"or choose another --out", file=sys.stderr)
+        return ExitCode.INPUT
+    hint = "" if debug else " (run with --debug for the traceback)"
+    print(f"internal error: {type(e).__name__}: {first}{hint}", file=sys.stderr)
+    return ExitCode.INTERNAL
 
 
 if __name__ == "__main__":

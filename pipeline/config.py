@@ -38,7 +38,8 @@ def _f(default: Any, lo: float | None = None, hi: float | None = None, choices: 
 @dataclass(frozen=True)
 class StudyConfig:
     name: str = _f("study")
-    out: str = _f("runs/study", doc="output folder, relative to the current directory")
+    out: str = _f("runs/study", doc="output folder, relative to the current directory; "
+                                    "a leading ~ is the home folder")
     flows_vph: list[float] = _f([2000.0], lo=1.0, hi=4000.0, doc="input flow per lane")
     penetrations: list[float] = _f([0.0], lo=0.0, hi=1.0, doc="CAV share of vehicles, 0..1")
     seeds: list[int] = _f([1], lo=0, hi=2**31 - 1)
@@ -241,10 +242,18 @@ def load_workflow(path: str | Path | None, overrides: list[str] = ()) -> Workflo
     raw: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
+        if p.is_dir():
+            raise ConfigError(f"{where}: is a folder; --workflow expects a TOML file "
+                              f"(e.g. workflows/smoke.toml)")
         if not p.is_file():
             raise ConfigError(f"{where}: workflow file not found")
         try:
-            raw = tomllib.loads(p.read_text())
+            raw = tomllib.loads(p.read_text(encoding="utf-8"))
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{where}: not a UTF-8 text file (byte {e.start}); a workflow "
+                              f"is a TOML file") from None
+        except OSError as e:
+            raise ConfigError(f"{where}: cannot read the workflow file ({e.strerror})") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{where}: not valid TOML: {e}") from None
     for text in overrides:
@@ -290,11 +299,31 @@ def _cross_checks(wf: Workflow, where: str) -> None:
         raise ConfigError(f"{where}: 'humans.cc1_shift_s' = {h.cc1_shift_s} is below "
                           f"humans.action_step_s = {h.action_step_s}; the shortest desired "
                           f"headway must be at least the reaction interval")
+    _check_unique_ids(wf, where)
     n = wf.normalisation
     if n.speed_min_mps >= n.speed_max_mps:
         raise ConfigError(f"{where}: 'normalisation.speed_min_mps' must be < speed_max_mps")
     if wf.mpc:
         mpc_settings(wf)  # raises ConfigError naming the bad [mpc] key
+
+
+def _check_unique_ids(wf: Workflow, where: str) -> None:
+    """Scenario ids carry the flow in whole veh/h and the penetration in whole percent (see
+    ``pipeline.traffic.scenario.Scenario.scenario_id``); two grid values that round to the same
+    id would share one partition and one of them would silently vanish, so they are refused."""
+    for key, values, tag in (("study.flows_vph", wf.study.flows_vph,
+                              lambda f: f"{f:04.0f}"),
+                             ("study.penetrations", wf.study.penetrations,
+                              lambda p: f"{round(p * 100):03d}")):
+        seen: dict[str, float] = {}
+        for v in values:
+            t = tag(v)
+            if t in seen:
+                unit = "veh/h" if key.endswith("vph") else "percentage point"
+                raise ConfigError(f"{where}: '{key}' has {seen[t]!r} and {v!r}, which give the "
+                                  f"same scenario id; values must differ by at least 1 {unit} "
+                                  f"after rounding")
+            seen[t] = v
 
 
 def mpc_settings(wf: Workflow):

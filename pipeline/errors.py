@@ -24,6 +24,9 @@ class ExitCode(IntEnum):
     STALE = 5
     #: Another run holds the output folder's lock.
     LOCKED = 6
+    #: A stored partition failed its checksum or could not be read: it was moved to
+    #: ``<out>/quarantine/``; the next run recomputes it.
+    CORRUPT = 7
     #: Interrupted (Ctrl-C / SIGTERM); finished work is kept for the resume.
     INTERRUPTED = 130
 
@@ -56,3 +59,25 @@ class FmuCheckError(PipelineError):
     """An FMU does not load or does not reproduce its reference results."""
 
     exit_code = ExitCode.FMU_CHECK
+
+
+class CorruptPartitionError(PipelineError):
+    """A stored Parquet file is damaged (page checksum, footer); it has been moved aside.
+
+    ``args`` are ``(path, reason, moved_to)`` so the error survives pickling from a dask
+    worker (the driver quarantines what a worker found)."""
+
+    exit_code = ExitCode.CORRUPT
+
+    def __init__(self, path, reason: str, moved_to=None):
+        super().__init__(str(path), reason, None if moved_to is None else str(moved_to))
+
+    @property
+    def path(self) -> str:
+        return self.args[0]
+
+    def __str__(self) -> str:
+        path, reason, moved = self.args
+        where = f"; moved to {moved}" if moved else ""
+        return (f"{path}: corrupt Parquet file ({reason}){where}; "
+                f"run the same command again to recompute it")

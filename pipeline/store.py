@@ -1,35 +1,58 @@
-"""Dataset I/O at the edges: atomic Parquet partitions, manifests and resume bookkeeping.
+"""Dataset I/O at the edges: atomic, checksummed Parquet partitions, fingerprints, the manifest,
+the output-folder lock and resume bookkeeping.
 
 A partition is written to a temporary file in its final directory and renamed into place, so
-a partition file that exists is complete: a run killed mid-write leaves at most a ``.tmp`` file,
-which the next run removes. "Is this unit of work done?" is answered by the partition's
-existence alone, which is what makes resume exact (no missing, no duplicated rows).
+a partition file that exists is complete: a run killed mid-write leaves at most a temporary
+named ``.<name>.<32 hex>.pipeline-tmp``, which the next run removes (only such names, and only
+inside this program's own dataset folders: nothing else under ``--out`` is ever deleted).
+Every file is written with Parquet page checksums (CRC32) and read with their verification, so
+damaged bytes are an error (:class:`pipeline.errors.CorruptPartitionError`), never numbers: the
+damaged file is moved to ``DIR/quarantine/`` (never deleted) and recomputed by the next run.
+Each file carries the :class:`pipeline.provenance.Fingerprint` of what made it in its
+key-value metadata; ``manifest.json`` mirrors them.
 
 Layout under an output folder ``DIR``::
 
-    DIR/manifest.json                          resolved config, versions, seed
+    DIR/.lock                                  held (flock) by the run using the folder
+    DIR/manifest.json                          resolved config, versions, fingerprints
     DIR/trajectories/scenario_id=<id>/part-0.parquet
     DIR/scenarios/<id>.parquet                 one row per finished scenario
     DIR/scenarios.parquet                      all finished scenarios (rebuilt at stage end)
     DIR/energy/scenario_id=<id>/part-0.parquet
     DIR/fleet.parquet
+    DIR/quarantine/                            damaged files moved aside
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import platform
+import re
+import shutil
+import sys
+import time
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import pandas as pd
 import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from pipeline.errors import CorruptPartitionError, InputError, LockedError
+from pipeline.provenance import METADATA_KEY, Fingerprint
+
 PART_NAME = "part-0.parquet"
+TMP_SUFFIX = ".pipeline-tmp"
+# Exactly the names tmp_path() makes: a user's ".notes.tmp" or another tool's file never matches.
+_TMP_RE = re.compile(r"^\..+\.[0-9a-f]{32}" + re.escape(TMP_SUFFIX) + "$")
+# This program's dataset folders (relative to DIR); cleanup looks nowhere else.
+DATASET_DIRS = ("trajectories", "energy", "scenarios", "report", "plots")
+QUARANTINE = "quarantine"
 
 
 def partition_dir(root: Path, dataset: str, scenario_id: str) -> Path:
@@ -40,20 +63,33 @@ def partition_path(root: Path, dataset: str, scenario_id: str) -> Path:
     return partition_dir(root, dataset, scenario_id) / PART_NAME
 
 
-def write_table_atomic(table: pa.Table, path: Path) -> None:
-    """Write ``table`` to ``path`` so that the file either exists complete or not at all."""
+def tmp_path(path: Path) -> Path:
+    """A temporary sibling of ``path`` with a name only this program makes."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.{uuid.uuid4().hex}{TMP_SUFFIX}")
+
+
+def write_table_atomic(table: pa.Table, path: Path,
+                       fingerprint: Fingerprint | None = None) -> None:
+    """Write ``table`` to ``path`` so that the file either exists complete or not at all,
+    with page checksums and (if given) the fingerprint in the key-value metadata."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    if fingerprint is not None:
+        meta = dict(table.schema.metadata or {})
+        meta.update(fingerprint.to_metadata())
+        table = table.replace_schema_metadata(meta)
+    tmp = tmp_path(path)
     try:
-        pq.write_table(table, tmp, compression="zstd")
+        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
 
 
-def write_partition(root: Path, dataset: str, scenario_id: str, table: pa.Table) -> Path:
+def write_partition(root: Path, dataset: str, scenario_id: str, table: pa.Table,
+                    fingerprint: Fingerprint | None = None) -> Path:
     """Atomically write one scenario's partition of ``dataset``.
 
     The partition column is carried by the directory name (hive style), so it is dropped from
@@ -62,21 +98,103 @@ def write_partition(root: Path, dataset: str, scenario_id: str, table: pa.Table)
     if "scenario_id" in table.column_names:
         table = table.drop_columns(["scenario_id"])
     path = partition_path(root, dataset, scenario_id)
-    write_table_atomic(table, path)
+    write_table_atomic(table, path, fingerprint)
     return path
 
 
 def remove_stale_temporaries(root: Path) -> int:
-    """Delete ``.tmp`` files left by an interrupted run; returns how many were removed."""
+    """Delete temporaries left by an interrupted run of this program; returns how many.
+
+    Only names made by :func:`tmp_path`, only in ``DIR`` itself and its dataset folders (one
+    partition level deep): a user's files and other tools' temporaries are left alone. Call it
+    with the folder's lock held, so no other run of ours is writing there."""
+    root = Path(root)
+    dirs = [root]
+    for name in DATASET_DIRS:
+        d = root / name
+        if d.is_dir():
+            dirs.append(d)
+            dirs.extend(p for p in d.iterdir() if p.is_dir() and p.name.startswith("scenario_id="))
     n = 0
-    for tmp in Path(root).rglob(".*.tmp"):
-        tmp.unlink(missing_ok=True)
-        n += 1
+    for d in dirs:
+        for f in d.iterdir():
+            if f.is_file() and _TMP_RE.match(f.name):
+                f.unlink(missing_ok=True)
+                n += 1
     return n
 
 
 def has_partition(root: Path, dataset: str, scenario_id: str) -> bool:
     return partition_path(root, dataset, scenario_id).exists()
+
+
+# ---- checked reads -----------------------------------------------------------------------
+
+def verify_file(path: Path) -> str | None:
+    """Why ``path`` is not a readable, checksum-clean Parquet file, or None if it is."""
+    try:
+        pq.ParquetFile(path, page_checksum_verification=True).read()
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any failure to decode is damage
+        return f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"
+    return None
+
+
+def quarantine(path: Path, root: Path | None = None) -> Path:
+    """Move a damaged file to ``DIR/quarantine/<its path under DIR>.<time>`` (never delete)."""
+    path = Path(path)
+    if root is None:  # the output folder: the parent of the dataset folder
+        root = path.parent
+        while root.name and (root.name.startswith("scenario_id=") or root.name in DATASET_DIRS):
+            root = root.parent
+    try:
+        rel = path.resolve().relative_to(Path(root).resolve())
+    except ValueError:
+        rel = Path(path.name)
+    dest = Path(root) / QUARANTINE / f"{rel}.{time.strftime('%Y%m%dT%H%M%S')}"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(path), dest)
+    return dest
+
+
+def corrupt(path: Path, reason: str, root: Path | None = None) -> CorruptPartitionError:
+    """Quarantine ``path`` and return the error to raise."""
+    moved = quarantine(path, root) if Path(path).exists() else None
+    return CorruptPartitionError(path, reason, moved)
+
+
+def read_table(path: Path, **kwargs) -> pa.Table:
+    """``pq.read_table`` with page checksums verified; a damaged file is quarantined and
+    raised as ``CorruptPartitionError`` (a bad filter or column stays a plain error)."""
+    try:
+        return pq.read_table(path, page_checksum_verification=True, **kwargs)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:
+        reason = verify_file(path)
+        if reason is None:
+            raise
+        raise corrupt(path, reason) from exc
+
+
+def read_fingerprint(path: Path) -> Fingerprint | None:
+    """The fingerprint stored in a Parquet file's footer (None: written without one).
+
+    A footer that cannot be decoded quarantines the file (``CorruptPartitionError``)."""
+    try:
+        meta = pq.read_metadata(path).metadata or {}
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # noqa: BLE001
+        raise corrupt(path, f"footer: {type(exc).__name__}: {str(exc)[:120]}") from exc
+    raw = meta.get(METADATA_KEY)
+    if raw is None:
+        return None
+    try:
+        return Fingerprint.from_json(raw)
+    except (ValueError, TypeError) as exc:
+        raise corrupt(path, f"unreadable fingerprint: {exc}") from exc
 
 
 def read_dataset(root: Path, dataset: str, columns: list[str] | None = None,
@@ -86,16 +204,26 @@ def read_dataset(root: Path, dataset: str, columns: list[str] | None = None,
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such dataset (run the stage that writes it first)")
     part = ds.partitioning(pa.schema([("scenario_id", pa.string())]), flavor="hive")
-    dset = ds.dataset(path, format="parquet", partitioning=part,
+    fmt = ds.ParquetFileFormat(default_fragment_scan_options=ds.ParquetFragmentScanOptions(
+        page_checksum_verification=True))
+    dset = ds.dataset(path, format=fmt, partitioning=part,
                       exclude_invalid_files=False, ignore_prefixes=[".", "_"])
-    return dset.to_table(columns=columns, filter=filter_expr).to_pandas()
+    try:
+        return dset.to_table(columns=columns, filter=filter_expr).to_pandas()
+    except Exception:
+        # Name (and move aside) the damaged file rather than fail on the whole dataset.
+        for f in sorted(path.glob(f"scenario_id=*/{PART_NAME}")):
+            reason = verify_file(f)
+            if reason is not None:
+                raise corrupt(f, reason, Path(root)) from None
+        raise
 
 
 def read_partition(root: Path, dataset: str, scenario_id: str,
                    columns: list[str] | None = None) -> pd.DataFrame:
     # partitioning=None: the directory name is not parsed (the id is known, added below)
-    df = pq.read_table(partition_path(root, dataset, scenario_id), columns=columns,
-                       partitioning=None).to_pandas()
+    df = read_table(partition_path(root, dataset, scenario_id), columns=columns,
+                    partitioning=None).to_pandas()
     if columns is None or "scenario_id" in columns:
         df.insert(0, "scenario_id", scenario_id)
     return df
@@ -111,6 +239,112 @@ def list_partitions(root: Path, dataset: str) -> list[str]:
         for d in path.iterdir()
         if d.is_dir() and d.name.startswith("scenario_id=") and (d / PART_NAME).exists()
     )
+
+
+# ---- the output folder -------------------------------------------------------------------
+
+def resolve_out(out: str | Path, create: bool = True) -> Path:
+    """Check an output folder (``~`` expanded) and create it; ``InputError`` naming the path
+    and the problem. Nothing is written on error."""
+    text = str(out)
+    if not text.strip():
+        raise InputError("--out: empty output folder name; give a folder, e.g. --out runs/x")
+    root = Path(os.path.expanduser(text))
+    if root.exists() and not root.is_dir():
+        raise InputError(f"{root}: --out is an existing file, not a folder; choose a folder")
+    if not root.exists():
+        if not create:
+            raise InputError(f"{root}: no such output folder (run the traffic stage first)")
+        parent = next((p for p in root.parents if p.exists()), Path("."))
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise InputError(f"{root}: cannot create the output folder ({parent} is not "
+                             f"writable); choose another --out")
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise InputError(f"{root}: cannot create the output folder ({e.strerror}); "
+                             f"choose another --out") from None
+    if not os.access(root, os.W_OK | os.X_OK):
+        raise InputError(f"{root}: output folder is not writable; fix its permissions or "
+                         f"choose another --out")
+    return root
+
+
+_HELD: dict[str, list] = {}  # resolved folder -> [fd, depth]: the lock is re-entrant per process
+
+
+@contextmanager
+def output_lock(root: Path) -> Iterator[None]:
+    """Hold ``DIR/.lock`` exclusively (``flock``) for the block; ``LockedError`` at once, naming
+    the other run's pid, if another process holds it. Re-entrant within a process (the study
+    runner holds it around the stages, which take it again)."""
+    key = str(Path(root).resolve())
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    path = Path(root) / ".lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise LockedError(f"{root}: in use by another run (pid {other}); wait for it to "
+                          f"finish or choose another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _HELD[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        del _HELD[key]
+        os.close(fd)  # releases the flock; the file stays (removing it would race)
+
+
+# ---- manifest ----------------------------------------------------------------------------
+
+def manifest_path(root: Path) -> Path:
+    return Path(root) / "manifest.json"
+
+
+def read_manifest(root: Path) -> dict:
+    """The folder's manifest, {} if absent. A damaged one is moved to quarantine (the
+    partitions carry their own fingerprints, from which it is rebuilt) and {} returned."""
+    path = manifest_path(root)
+    if not path.exists():
+        return {}
+    try:
+        m = json.loads(path.read_text())
+        if not isinstance(m, dict):
+            raise ValueError("not a JSON object")
+        return m
+    except (ValueError, UnicodeDecodeError) as e:
+        moved = quarantine(path, root)
+        print(f"warning: {path}: not a valid manifest ({e}); moved to {moved}, rebuilt from "
+              f"the partitions' fingerprints", file=sys.stderr)
+        return {}
+
+
+def update_manifest(root: Path, partitions: dict[str, Fingerprint | None] | None = None,
+                    **fields: Any) -> dict:
+    """Read-modify-write ``manifest.json`` (atomically; the caller holds the folder lock).
+
+    ``partitions`` maps a path under DIR (``trajectories/scenario_id=x``) to its fingerprint
+    (None removes the entry)."""
+    m = read_manifest(root)
+    m.update(fields)
+    parts = m.setdefault("partitions", {})
+    for rel, fp in (partitions or {}).items():
+        if fp is None:
+            parts.pop(rel, None)
+        else:
+            parts[rel] = json.loads(fp.to_json())
+    write_json_atomic(m, manifest_path(root))
+    return m
 
 
 def versions() -> dict[str, str]:
@@ -130,9 +364,13 @@ def versions() -> dict[str, str]:
 def write_json_atomic(obj: Any, path: Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
+    tmp = tmp_path(path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def read_json(path: Path) -> Any:

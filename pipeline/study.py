@@ -23,7 +23,6 @@ marked ``converged = False`` with the reason, which the report shows.
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import sys
 from pathlib import Path
 
@@ -98,22 +97,24 @@ def _next_speed(history: list[tuple[float, float]], lo: float, hi: float) -> flo
     return float(min(max(nxt, lo), hi))
 
 
-def _copy_accepted(search_dir: Path, out_dir: Path, trial: Trial, grid_id: str) -> None:
+def _copy_accepted(wf: Workflow, search_dir: Path, out_dir: Path, trial: Trial,
+                   grid_id: str) -> None:
     """Put an accepted trial into the main dataset under its grid id (trajectory files carry
     no scenario id column, so the partition file is copied as is)."""
+    # The copy's fingerprint names the grid scenario at the tuned speed, so that a stale
+    # check (or --rerun-stale) of the main dataset sees the grid point it stands for.
+    fp = traffic_stage.fingerprint(wf, Scenario(**{**dataclasses.asdict(trial)}))
     src = store.partition_path(search_dir, "trajectories", trial.scenario_id)
-    dst = store.partition_path(out_dir, "trajectories", grid_id)
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.copy.tmp")
-    shutil.copyfile(src, tmp)
-    tmp.replace(dst)
-    row = pq.read_table(traffic_stage._scenario_row_path(search_dir, trial.scenario_id))
+    store.write_partition(out_dir, "trajectories", grid_id, store.read_table(src), fp)
+    row = store.read_table(traffic_stage._scenario_row_path(search_dir, trial.scenario_id))
     row = row.set_column(0, "scenario_id", pa.array([grid_id]))
-    store.write_table_atomic(row, traffic_stage._scenario_row_path(out_dir, grid_id))
+    store.write_table_atomic(row, traffic_stage._scenario_row_path(out_dir, grid_id), fp)
+    store.update_manifest(out_dir, traffic_stage._partition_entries(grid_id, fp))
 
 
 def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = None,
-                           progress: bool = True, scheduler: str | None = None) -> pd.DataFrame:
+                           progress: bool = True, scheduler: str | None = None,
+                           rerun_stale: bool = False) -> pd.DataFrame:
     """Run the traffic grid with tuned CAV speeds; returns the normalisation table."""
     out_dir = Path(out_dir)
     n = wf.normalisation
@@ -121,7 +122,8 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
     refs = [sc for sc in grid if sc.penetration == 0.0]
     cav = [sc for sc in grid if sc.penetration > 0.0]
     ref_table = traffic_stage.run_traffic(wf, out_dir, workers, scenarios=refs,
-                                          progress=progress, scheduler=scheduler)
+                                          progress=progress, scheduler=scheduler,
+                                          rerun_stale=rerun_stale)
     t_ref = {(r.flow_vph, r.seed): r.mean_travel_time_s for r in ref_table.itertuples()}
     search_dir = out_dir / "normalisation"
     history: dict[str, list[tuple[float, float]]] = {sc.scenario_id: [] for sc in cav}
@@ -140,8 +142,8 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
             print(f"normalisation: iteration {it + 1}/{n.max_iterations}, "
                   f"{len(batch)} scenario(s)", file=sys.stderr, flush=True)
         table = traffic_stage.run_traffic(wf, search_dir, workers, scenarios=list(batch.values()),
-                                          progress=progress, scheduler=scheduler
-                                          ).set_index("scenario_id")
+                                          progress=progress, scheduler=scheduler,
+                                          rerun_stale=rerun_stale).set_index("scenario_id")
         still = []
         for sc in active:
             sid = sc.scenario_id
@@ -174,7 +176,7 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
             note = f"closest {best_c:+.1%} after {len(history[sid])} trial(s); speed bound reached"
         else:
             note = f"closest {best_c:+.1%} after {len(history[sid])} trial(s); iteration limit"
-        _copy_accepted(search_dir, out_dir, trials[sid][k], sid)
+        _copy_accepted(wf, search_dir, out_dir, trials[sid][k], sid)
         t_ref_s = t_ref[(sc.flow_vph, sc.seed)]
         rows.append({"scenario_id": sid, "flow_vph": sc.flow_vph, "penetration": sc.penetration,
                      "seed": sc.seed, "cav_controller": sc.cav_controller,
@@ -194,16 +196,67 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
     return table.to_pandas()
 
 
+def _check_energy_settings(wf: Workflow, out_dir: Path, rerun_stale: bool) -> None:
+    """Refuse before the traffic stage runs when stored energy partitions were made under other
+    energy settings (powertrains, rules, FMUs, code): otherwise new traffic would be written
+    and the energy stage would stop afterwards."""
+    from pipeline.energy.stage import fingerprint as energy_fp
+    from pipeline.energy.cycle import CycleRules
+    from pipeline.errors import StaleError
+    from pipeline.provenance import describe_change
+
+    ids = store.list_partitions(out_dir, "energy")
+    if rerun_stale or not ids:
+        return
+    want = energy_fp(wf, CycleRules.from_workflow(wf), "", {}, "").shared()
+    for sid in ids:
+        have = store.read_fingerprint(store.partition_path(out_dir, "energy", sid))
+        if have is None:
+            continue  # reported by the energy stage with its full check
+        have = dataclasses.replace(have.shared(), fmus={}, config={
+            k: v for k, v in have.config.items() if k != "runner"})
+        want_cmp = dataclasses.replace(want, config={
+            k: v for k, v in want.config.items() if k != "runner"})
+        if have != want_cmp:
+            raise StaleError(f"{out_dir}: energy partitions (e.g. {sid}) were made with "
+                             f"{describe_change(have, want_cmp)}; rerun with --rerun-stale "
+                             f"to recompute the stale partitions, or choose a new --out")
+
+
 def run_study(wf: Workflow, out_dir: Path, scheduler: str | None = None,
-              workers: int | None = None, progress: bool = True) -> Path:
-    """Traffic (normalised if enabled), energy and report; returns the report index path."""
+              workers: int | None = None, progress: bool = True,
+              rerun_stale: bool = False) -> Path:
+    """Traffic (normalised if enabled), energy and report; returns the report index path.
+
+    The folder's lock is held throughout; stored results are checked against this workflow
+    before anything runs (see ``pipeline.provenance``)."""
     from pipeline.energy.stage import run_energy
     from pipeline.report.report import write_report
 
-    out_dir = Path(out_dir)
-    if wf.normalisation.enabled:
-        normalise_travel_times(wf, out_dir, workers, progress, scheduler)
-    else:
-        traffic_stage.run_traffic(wf, out_dir, workers, progress=progress, scheduler=scheduler)
-    run_energy(wf, out_dir, scheduler=scheduler, workers=workers, progress=progress)
-    return write_report(out_dir)
+    out_dir = store.resolve_out(out_dir)
+    with store.output_lock(out_dir):
+        _check_energy_settings(wf, out_dir, rerun_stale)
+        if wf.normalisation.enabled:
+            normalise_travel_times(wf, out_dir, workers, progress, scheduler, rerun_stale)
+        else:
+            traffic_stage.run_traffic(wf, out_dir, workers, progress=progress,
+                                      scheduler=scheduler, rerun_stale=rerun_stale)
+        run_energy(wf, out_dir, scheduler=scheduler, workers=workers, progress=progress,
+                   rerun_stale=rerun_stale)
+        index = write_report(out_dir)
+        record_report(out_dir)
+        return index
+
+
+def record_report(out_dir: Path) -> None:
+    """The report's fingerprint (its input files' digests and the report code) in the manifest."""
+    from pipeline.provenance import Fingerprint, code_version
+
+    inputs = {}
+    for name in ("fleet.parquet", "scenarios.parquet", "normalisation.parquet"):
+        path = Path(out_dir) / name
+        if path.exists():
+            fp = store.read_fingerprint(path)
+            inputs[name] = fp.digest if fp is not None else "none"
+    store.update_manifest(out_dir, {"report": Fingerprint("report", code=code_version("report"),
+                                                          inputs=inputs)})

@@ -54,12 +54,12 @@ def read_scenarios(out_dir: Path) -> dict[str, dict]:
     out_dir = Path(out_dir)
     path = out_dir / "scenarios.parquet"
     if path.exists():
-        df = pq.read_table(path).to_pandas()
+        df = store.read_table(path).to_pandas()
     else:
         parts = sorted((out_dir / "scenarios").glob("*.parquet"))
         if not parts:
             return {}
-        df = pd.concat([pq.read_table(p).to_pandas() for p in parts], ignore_index=True)
+        df = pd.concat([store.read_table(p).to_pandas() for p in parts], ignore_index=True)
     return {str(r["scenario_id"]): r for r in df.to_dict("records")}
 
 
@@ -168,8 +168,9 @@ def fleet_table(energy: pd.DataFrame, scenarios: pd.DataFrame | None = None) -> 
         ["scenario_id", "powertrain"], ignore_index=True)
 
 
-def write_fleet(out_dir: Path) -> pd.DataFrame:
-    """Rebuild ``DIR/fleet.parquet`` from ``DIR/energy/`` and ``DIR/scenarios.parquet``."""
+def write_fleet(out_dir: Path, fingerprint=None) -> pd.DataFrame:
+    """Rebuild ``DIR/fleet.parquet`` from ``DIR/energy/`` and ``DIR/scenarios.parquet``
+    (``fingerprint``: a ``pipeline.provenance.Fingerprint`` stored in the file's metadata)."""
     out_dir = Path(out_dir)
     try:
         energy = store.read_dataset(out_dir, "energy")
@@ -180,5 +181,5 @@ def write_fleet(out_dir: Path) -> pd.DataFrame:
     fleet = fleet_table(energy, scenarios)
     if not fleet.empty:
         store.write_table_atomic(pa.Table.from_pandas(fleet, preserve_index=False),
-                                 out_dir / "fleet.parquet")
+                                 out_dir / "fleet.parquet", fingerprint)
     return fleet

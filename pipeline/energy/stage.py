@@ -42,6 +42,7 @@ small battery imbalance (METHOD 6). ``electricity_kwh_per_100km`` is net battery
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import os
@@ -61,9 +62,12 @@ import pyarrow.parquet as pq
 
 from pipeline import store
 from pipeline.energy.cycle import CycleRules, build_cycle
+from pipeline.errors import CorruptPartitionError, StaleError
+from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, file_sha256
 from pipeline.schema import ENERGY
 
 DEFAULT_RUNNER = "pipeline.energy.fmu_runner:PowertrainFMU"
+CONNECT_TIMEOUT_S = 10  # a wrong --scheduler fails in seconds, not after dask's 30 s
 
 # The runner's result keys copied into the energy table as they are.
 _RESULT_KEYS = ("distance_m", "duration_s", "fuel_l", "electricity_kwh", "soc_delta",
@@ -126,8 +130,18 @@ def _read_chunk(task: ChunkTask) -> pa.Table:
     if math.isfinite(hi_s):
         filters.append(("time_s", "<=", hi_s))
     # Dictionary-decoded strings cost more than the rest of the read together.
-    table = pq.read_table(path, columns=_TRAJECTORY_COLUMNS, filters=filters,
-                          read_dictionary=["vehicle_id", "driver"])
+    try:
+        table = pq.read_table(path, columns=_TRAJECTORY_COLUMNS, filters=filters,
+                              read_dictionary=["vehicle_id", "driver"],
+                              page_checksum_verification=True)
+    except FileNotFoundError:
+        raise
+    except Exception:
+        reason = store.verify_file(path)
+        if reason is None:
+            raise
+        # The driver moves the file aside (the worker's retries must still find it).
+        raise CorruptPartitionError(path, reason) from None
     return table.unify_dictionaries().combine_chunks()
 
 
@@ -229,7 +243,7 @@ def _plan_chunks(out_dir: Path, scenario_id: str, per_task: int) -> tuple[list[_
     each chunk's window covers a small part of the partition.
     """
     path = store.partition_path(out_dir, "trajectories", scenario_id)
-    t = pq.read_table(path, columns=["vehicle_id", "time_s"], read_dictionary=["vehicle_id"])
+    t = store.read_table(path, columns=["vehicle_id", "time_s"], read_dictionary=["vehicle_id"])
     t = t.unify_dictionaries().combine_chunks()
     if t.num_rows == 0:
         return [], 0
@@ -313,50 +327,157 @@ class _Progress:
             print(file=sys.stderr, flush=True)
 
 
-def _is_done(out_dir: Path, scenario_id: str) -> bool:
-    """An energy partition counts as done only if it is newer than its trajectories: a
-    scenario re-simulated by the traffic stage (e.g. by the normalisation search) must be
-    evaluated again rather than keep the energy of its previous trajectories."""
-    energy = store.partition_path(out_dir, "energy", scenario_id)
-    if not energy.exists():
-        return False
-    traj = store.partition_path(out_dir, "trajectories", scenario_id)
-    return energy.stat().st_mtime_ns >= traj.stat().st_mtime_ns
+def is_retryable(status: str) -> bool:
+    """Whether a failed row is a runtime or model failure that a rerun retries.
+
+    The rule: an exception inside the model (``failed: <pt> model error: ...``) or non-finite
+    model output (``failed: <pt> model returned non-finite ...``) may not happen again (a worker
+    out of memory, an FMU since rebuilt), so a partition holding such rows is not done and is
+    evaluated again by the next run. Failures that follow from the input data (a bad
+    trajectory, too short, trace not followed) are deterministic: kept, not retried."""
+    return status.startswith("failed:") and (" model error: " in status
+                                             or " model returned non-finite " in status)
+
+
+def _fmu_hashes(fmu_pairs) -> dict[str, str]:
+    from pipeline.fmus import stored_hash
+
+    return {p: stored_hash(Path(path)) or file_sha256(Path(path)) for p, path in fmu_pairs}
+
+
+def fingerprint(wf, rules: CycleRules, traj_digest: str, fmus: dict[str, str],
+                runner: str) -> Fingerprint:
+    """What determines one scenario's energy partition."""
+    return Fingerprint("energy", config={**config_keys(wf, "energy"), "runner": runner},
+                       scenario=dataclasses.asdict(rules), code=code_version("energy"),
+                       fmus=fmus, inputs={"trajectories": traj_digest})
+
+
+def _input_digest(out_dir: Path, sid: str, shared: Fingerprint,
+                  seen: dict[str, Fingerprint] | None = None) -> str:
+    """The trajectory partition's fingerprint digest (a file's SHA-256 if it has none: written
+    by another tool); ``StaleError`` if it was made under other traffic settings."""
+    path = store.partition_path(out_dir, "trajectories", sid)
+    fp = store.read_fingerprint(path)
+    if fp is not None and seen is not None:
+        seen[sid] = fp
+    if fp is None:
+        return file_sha256(path)
+    if fp.shared() != shared:
+        raise StaleError(f"{out_dir}: trajectories (e.g. {sid}) were made with "
+                         f"{describe_change(fp.shared(), shared)}; rerun the traffic stage "
+                         f"(`pipeline run traffic` or `run study`) with --rerun-stale to "
+                         f"recompute them, or choose a new --out")
+    return fp.digest
+
+
+def plan(wf, out_dir: Path, scenario_ids: list[str], fmu_pairs, runner: str,
+         rerun_stale: bool = False):
+    """Which scenarios to evaluate, before anything is written; ``StaleError`` when an energy
+    partition was made under other settings (unless ``rerun_stale``) or its trajectories were.
+
+    Returns (scenario ids to evaluate, the fingerprint each partition must have, the cycle
+    rules, the trajectories' stored fingerprints)."""
+    from pipeline.traffic.stage import expected_shared
+
+    shared = expected_shared(wf)
+    rules = _rules_by_scenario(wf, out_dir, scenario_ids)
+    fmus = _fmu_hashes(fmu_pairs)
+    upstream: dict[str, Fingerprint] = {}
+    want = {sid: fingerprint(wf, rules[sid], _input_digest(out_dir, sid, shared, upstream),
+                             fmus, runner)
+            for sid in scenario_ids}
+    orphans = sorted(set(store.list_partitions(out_dir, "energy")) - set(scenario_ids))
+    if orphans:
+        raise StaleError(f"{out_dir}: energy/scenario_id={orphans[0]} (and "
+                         f"{len(orphans) - 1} more) has no trajectory partition; rerun the "
+                         f"traffic stage, move it out of the folder, or choose a new --out")
+    todo, stale, retry = [], [], 0
+    for sid in scenario_ids:
+        path = store.partition_path(out_dir, "energy", sid)
+        if not path.exists():
+            todo.append(sid)
+            continue
+        try:
+            have = store.read_fingerprint(path)
+        except CorruptPartitionError as e:
+            print(f"energy: warning: {e}", file=sys.stderr)
+            todo.append(sid)
+            continue
+        if have != want[sid]:
+            stale.append((sid, have))
+        elif any(map(is_retryable, store.read_table(path, columns=["status"])
+                     .column("status").to_pylist())):
+            todo.append(sid)
+            retry += 1
+    if stale and not rerun_stale:
+        sid, have = stale[0]
+        why = (f"were made with {describe_change(have, want[sid])}" if have is not None
+               else "were made without a fingerprint (another version or tool)")
+        raise StaleError(f"{out_dir}: energy partitions (e.g. {sid}) {why}; rerun with "
+                         f"--rerun-stale to recompute the {len(stale)} stale partition(s), "
+                         f"or choose a new --out")
+    if retry:
+        print(f"energy: {retry} scenario(s) with model/runtime failures are evaluated again",
+              file=sys.stderr)
+    return sorted(todo + [sid for sid, _ in stale]), want, rules, upstream
 
 
 def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | None = None,
                progress: bool = True, *, fmu_paths: dict[str, Path] | None = None,
-               runner: str = DEFAULT_RUNNER) -> pd.DataFrame:
+               runner: str = DEFAULT_RUNNER, rerun_stale: bool = False) -> pd.DataFrame:
     """Evaluate every trajectory under ``out_dir`` with every powertrain; return the fleet table.
 
     ``scheduler`` is a dask scheduler address (else a local cluster of ``workers`` processes,
     default one per core). ``fmu_paths`` overrides the built FMUs (default:
     ``pipeline.fmus.ensure_built``); ``runner`` names the model class as ``module:Class`` and
     exists so that other model back-ends (or test doubles) can be plugged in.
-    Raises ``RuntimeError`` after writing every complete scenario if some chunk kept failing.
+    Holds the folder's lock; checks fingerprints first (``plan``). Raises after writing every
+    complete scenario if some chunk kept failing (``CorruptPartitionError`` for a damaged
+    trajectory file, which is moved to ``DIR/quarantine/``).
     """
+    out_dir = store.resolve_out(out_dir, create=False)
+    with store.output_lock(out_dir):
+        return _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner,
+                           rerun_stale)
+
+
+def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, rerun_stale):
     from pipeline.energy.aggregate import write_fleet
 
-    out_dir = Path(out_dir)
     scenario_ids = store.list_partitions(out_dir, "trajectories")
     if not scenario_ids:
         raise FileNotFoundError(f"{out_dir / 'trajectories'}: no trajectory partitions "
                                 f"(run the traffic stage first)")
-    if (out_dir / "energy").exists():
-        store.remove_stale_temporaries(out_dir / "energy")
-    todo = [s for s in scenario_ids if not _is_done(out_dir, s)]
+    powertrains = list(wf.energy.powertrains)
+    paths = fmu_paths if fmu_paths is not None else _default_fmu_paths(powertrains)
+    fmu_pairs = tuple((p, str(Path(paths[p]).resolve())) for p in powertrains)
+    todo, want, rules, upstream = plan(wf, out_dir, scenario_ids, fmu_pairs, runner,
+                                       rerun_stale)
+    store.remove_stale_temporaries(out_dir)
+    m = store.read_manifest(out_dir)
+    entries: dict[str, Fingerprint | None] = {
+        k: None for k in m.get("partitions", {}) if k.startswith("energy/")}
+    for sid in set(scenario_ids) - set(todo):
+        entries[f"energy/scenario_id={sid}"] = want[sid]
+    for sid, fp in upstream.items():  # a deleted manifest is rebuilt from the files
+        entries[f"trajectories/scenario_id={sid}"] = fp
+    stages = {**m.get("stages", {}), "energy": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    # The config of this run: its traffic keys agree with every trajectory's (checked above).
+    store.update_manifest(out_dir, entries, stages=stages, config=wf.to_dict(),
+                          workflow_file=wf.source, versions=store.versions())
     skipped = len(scenario_ids) - len(todo)
     if progress and skipped:
         print(f"energy: {skipped} scenario(s) already done, skipped", file=sys.stderr)
 
     if todo:
-        powertrains = list(wf.energy.powertrains)
-        paths = fmu_paths if fmu_paths is not None else _default_fmu_paths(powertrains)
-        fmu_pairs = tuple((p, str(Path(paths[p]).resolve())) for p in powertrains)
-        rules = _rules_by_scenario(wf, out_dir, todo)
         _run_tasks(out_dir, todo, rules, fmu_pairs, runner, wf.energy.vehicles_per_task,
-                   scheduler, workers, progress)
-    fleet = write_fleet(out_dir)
+                   scheduler, workers, progress, want)
+    energy_fps = {s: want[s] for s in scenario_ids}
+    fleet_fp = Fingerprint("fleet", code=code_version("fleet"),
+                           inputs={s: fp.digest for s, fp in sorted(energy_fps.items())})
+    fleet = write_fleet(out_dir, fingerprint=fleet_fp)
+    store.update_manifest(out_dir, {"fleet.parquet": fleet_fp})
     if progress and not fleet.empty:
         # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here too.
         n = fleet[["n_vehicles", "n_ok", "n_excluded", "n_failed"]].sum()
@@ -368,7 +489,8 @@ def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | N
 
 def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRules],
                fmu_pairs: tuple[tuple[str, str], ...], runner: str, per_task: int,
-               scheduler: str | None, workers: int | None, progress: bool) -> None:
+               scheduler: str | None, workers: int | None, progress: bool,
+               fingerprints: dict[str, Fingerprint]) -> None:
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
@@ -377,7 +499,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
                                processes=True, dashboard_address=None)
         client = Client(cluster)
     else:
-        client = Client(scheduler)
+        client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
     try:
         if cluster is None:
             _check_shared_paths(client, [out_dir / "trajectories",
@@ -397,7 +519,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
             results[sid] = []
             n_evals += expected[sid]
             if not chunks:  # a scenario without vehicles is done: an empty partition
-                _write_scenario(out_dir, sid, [], 0)
+                _write_scenario(out_dir, sid, [], 0, fingerprints[sid])
             for k, chunk in enumerate(chunks):
                 task = ChunkTask(str(out_dir.resolve()), sid, chunk.vehicle_ids, rules[sid],
                                  fmu_pairs, runner, chunk.time_window_s)
@@ -406,10 +528,16 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
                 futures[fut] = sid
         meter = _Progress(len(futures), n_evals, progress)
         errors: list[str] = []
+        damaged: CorruptPartitionError | None = None
         for fut in as_completed(list(futures)):
             sid = futures.pop(fut)
             try:
                 table = fut.result()
+            except CorruptPartitionError as exc:  # keep going; the file is moved aside below
+                damaged = damaged or exc
+                pending[sid] = -1
+                results.pop(sid, None)
+                continue
             except Exception as exc:  # the chunk failed on every retry: report, keep going
                 errors.append(f"{sid}: {type(exc).__name__}: {exc}")
                 pending[sid] = -1
@@ -423,8 +551,10 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
             pending[sid] -= 1
             meter.update(table.num_rows)
             if pending[sid] == 0:
-                _write_scenario(out_dir, sid, results.pop(sid), expected[sid])
+                _write_scenario(out_dir, sid, results.pop(sid), expected[sid], fingerprints[sid])
         meter.close()
+        if damaged is not None:
+            raise store.corrupt(damaged.path, damaged.args[1], out_dir)
         if errors:
             raise RuntimeError(f"energy: {len(errors)} chunk(s) failed after retries; their "
                                f"scenarios were not written (re-run to retry): "
@@ -451,7 +581,8 @@ def _check_shared_paths(client, paths: list[Path]) -> None:
                            f"file system under the same paths")
 
 
-def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_rows: int) -> None:
+def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_rows: int,
+                    fp: Fingerprint) -> None:
     table = pa.concat_tables(tables) if tables else ENERGY.empty_table()
     # Reconciliation: rows out == vehicles in x powertrains, each pair exactly once.
     if table.num_rows != expected_rows:
@@ -461,4 +592,5 @@ def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_ro
     if table.select(["vehicle_id", "powertrain"]).to_pandas().duplicated().any():
         raise AssertionError(f"energy {sid}: duplicated (vehicle, powertrain) rows")
     table = table.sort_by([("vehicle_id", "ascending"), ("powertrain", "ascending")])
-    store.write_partition(out_dir, "energy", sid, table)
+    store.write_partition(out_dir, "energy", sid, table, fp)
+    store.update_manifest(out_dir, {f"energy/scenario_id={sid}": fp})

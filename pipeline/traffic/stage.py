@@ -8,6 +8,7 @@ Each scenario runs in a fresh worker process because libsumo holds one simulatio
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
@@ -20,13 +21,32 @@ import pyarrow.parquet as pq
 
 from pipeline import store
 from pipeline.config import Workflow
+from pipeline.errors import CorruptPartitionError, PipelineError, StaleError
+from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, git_describe
 from pipeline.schema import SCENARIO
 from pipeline.traffic import metrics
 from pipeline.traffic.scenario import Scenario, scenarios_of
 
 
+CONNECT_TIMEOUT_S = 10  # a wrong --scheduler fails in seconds, not after dask's 30 s
+
+
 def _scenario_row_path(out_dir: Path, scenario_id: str) -> Path:
     return Path(out_dir) / "scenarios" / f"{scenario_id}.parquet"
+
+
+def fingerprint(wf: Workflow, sc: Scenario) -> Fingerprint:
+    """What determines a scenario's trajectories and scenario row (one SUMO run makes both)."""
+    return Fingerprint("trajectories", config=config_keys(wf, "traffic"),
+                       scenario={**dataclasses.asdict(sc), "scenario_id": sc.scenario_id,
+                                 "kind": type(sc).__name__},
+                       code=code_version("traffic"))
+
+
+def expected_shared(wf: Workflow) -> Fingerprint:
+    """The settings every trajectory partition of a folder must share with this workflow."""
+    return Fingerprint("trajectories", config=config_keys(wf, "traffic"),
+                       code=code_version("traffic"))
 
 
 def is_done(out_dir: Path, scenario_id: str) -> bool:
@@ -38,16 +58,17 @@ def run_one(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
     """Run one scenario and write its trajectory partition, then its scenario row."""
     from pipeline.traffic.sim import run_scenario
 
+    fp = fingerprint(wf, sc)
     run = run_scenario(wf, sc)
     traj = run.trajectory
-    store.write_partition(out_dir, "trajectories", sc.scenario_id, traj)
+    store.write_partition(out_dir, "trajectories", sc.scenario_id, traj, fp)
     row = metrics.scenario_row(run, traj.select(
         ["vehicle_id", "time_s", "position_m", "speed_mps", "driver"]).to_pandas(), wf)
     row["controller_time_s"] = run.controller_time_s
     row["steps"] = run.steps
     store.write_table_atomic(pa.Table.from_pylist([{k: row[k] for k in SCENARIO.names}],
                                                   schema=SCENARIO),
-                             _scenario_row_path(out_dir, sc.scenario_id))
+                             _scenario_row_path(out_dir, sc.scenario_id), fp)
     return row
 
 
@@ -74,26 +95,123 @@ def _run_one_isolated(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
         Path(f.name).unlink(missing_ok=True)
 
 
-def write_manifest(wf: Workflow, out_dir: Path, stage: str) -> None:
-    path = Path(out_dir) / "manifest.json"
-    manifest = store.read_json(path) if path.exists() else {}
-    if manifest.get("config") not in (None, wf.to_dict()):
-        # Same output folder, different study: resuming would mix results of two configs.
-        raise RuntimeError(
-            f"{path}: this output folder holds results of a different configuration; "
-            f"use another --out or delete the folder")
-    manifest.update({"config": wf.to_dict(), "workflow_file": wf.source,
-                     "versions": store.versions(), "seeds": wf.study.seeds})
-    manifest.setdefault("stages", {})[stage] = time.strftime("%Y-%m-%dT%H:%M:%S")
-    store.write_json_atomic(manifest, path)
+def _stored(out_dir: Path, sid: str) -> tuple[bool, list[Fingerprint | None]]:
+    """Whether any file of scenario ``sid`` exists, and the fingerprints of those that do.
+    A damaged footer quarantines the file (it is then simply missing: recomputed here)."""
+    found, fps = False, []
+    for path in (store.partition_path(out_dir, "trajectories", sid),
+                 _scenario_row_path(out_dir, sid)):
+        if not path.exists():
+            continue
+        found = True
+        try:
+            fps.append(store.read_fingerprint(path))
+        except CorruptPartitionError as e:
+            _say(f"traffic: warning: {e}")
+            found = False  # recomputed below
+    return found, fps
+
+
+def _rebuild_scenario(fp: Fingerprint) -> Scenario | None:
+    """The grid point a stored partition was made for, from its fingerprint."""
+    fields = {f.name for f in dataclasses.fields(Scenario)}
+    kwargs = {k: v for k, v in fp.scenario.items() if k in fields}
+    if set(kwargs) != fields:
+        return None
+    cls = Scenario
+    if fp.scenario.get("kind") == "Trial":
+        from pipeline.study import Trial as cls  # noqa: N813 - normalisation trials
+    return cls(**kwargs)
+
+
+def plan(wf: Workflow, out_dir: Path, grid: list[Scenario],
+         rerun_stale: bool = False) -> tuple[list[Scenario], dict[str, Fingerprint]]:
+    """Which scenarios to run; raises ``StaleError`` (nothing written) when the folder holds
+    scenarios made under other settings and ``rerun_stale`` is off.
+
+    Every stored scenario of the folder is checked, not only this grid's: a finished
+    scenario of another grid is kept only if it shares this run's settings, so the folder never
+    mixes settings. Returns (scenarios to run, fingerprints of every stored scenario)."""
+    out_dir = Path(out_dir)
+    ids = set(store.list_partitions(out_dir, "trajectories"))
+    ids |= {p.stem for p in (out_dir / "scenarios").glob("*.parquet")}
+    by_id = {sc.scenario_id: sc for sc in grid}
+    shared = expected_shared(wf)
+    todo, done, stale, stored = [], {}, [], {}  # stale: (id, stored fp, expected fp, scenario to rerun)
+    for sid in sorted(ids | set(by_id)):
+        found, fps = _stored(out_dir, sid) if sid in ids else (False, [])
+        want = fingerprint(wf, by_id[sid]) if sid in by_id else None
+        if not found:
+            if want is not None:
+                todo.append(by_id[sid])
+            continue
+        have = next((f for f in fps if f is not None), None)
+        if have is not None:
+            stored[sid] = have
+        if any(f is None for f in fps) or any(f != fps[0] for f in fps):
+            have = None  # written without a fingerprint, or row and trajectories disagree
+        if want is None:  # a scenario of another grid in this folder
+            if have is not None and have.shared() == shared:
+                done[sid] = have
+                continue
+            stale.append((sid, have and have.shared(), shared,
+                          _rebuild_scenario(have) if have else None))
+        elif have == want:
+            if is_done(out_dir, sid):
+                done[sid] = have
+            else:
+                todo.append(by_id[sid])  # killed between trajectories and scenario row
+        elif have is not None and have.shared() == shared and not is_done(out_dir, sid):
+            todo.append(by_id[sid])
+        else:
+            stale.append((sid, have, want, by_id[sid]))
+    if stale and not rerun_stale:
+        sid, have, want, _ = stale[0]
+        why = (f"were made with {describe_change(have, want)}"
+               if have is not None else "were made without a fingerprint (another version or "
+               "tool)")
+        raise StaleError(f"{out_dir}: traffic partitions (e.g. {sid}) {why}; rerun with "
+                         f"--rerun-stale to recompute the {len(stale)} stale partition(s), "
+                         f"or choose a new --out")
+    for sid, _, _, sc in stale:
+        if sc is None:
+            raise StaleError(f"{out_dir}: trajectories/scenario_id={sid} has no usable "
+                             f"fingerprint and is not in this workflow's grid, so it cannot be "
+                             f"recomputed; move it out of the folder or choose a new --out")
+        todo.append(sc)
+    return todo, stored
+
+
+def write_manifest(wf: Workflow, out_dir: Path, stage: str,
+                   partitions: dict[str, Fingerprint] | None = None) -> None:
+    """The resolved config of this run, versions, and the fingerprint of every partition.
+
+    With ``partitions`` given, the traffic entries are replaced by exactly these (what is on
+    disk now), so entries of quarantined or vanished files do not linger."""
+    m = store.read_manifest(out_dir)
+    if partitions is not None:
+        gone = {k: None for k in m.get("partitions", {})
+                if k.startswith(("trajectories/", "scenarios/")) and k not in partitions}
+        partitions = {**gone, **partitions}
+    stages = {**m.get("stages", {}), stage: time.strftime("%Y-%m-%dT%H:%M:%S")}
+    store.update_manifest(out_dir, partitions, config=wf.to_dict(), workflow_file=wf.source,
+                          versions={**store.versions(), "git": git_describe()},
+                          seeds=wf.study.seeds, stages=stages)
+
+
+def _partition_entries(sid: str, fp: Fingerprint) -> dict[str, Fingerprint]:
+    return {f"trajectories/scenario_id={sid}": fp, f"scenarios/{sid}.parquet": fp}
 
 
 def collect_scenarios(out_dir: Path) -> pd.DataFrame:
     """Concatenate the per-scenario rows into ``scenarios.parquet`` and return them."""
     files = sorted((Path(out_dir) / "scenarios").glob("*.parquet"))
-    tables = [pq.read_table(f, schema=SCENARIO) for f in files]
+    tables = [store.read_table(f, schema=SCENARIO) for f in files]
     table = pa.concat_tables(tables) if tables else SCENARIO.empty_table()
-    store.write_table_atomic(table, Path(out_dir) / "scenarios.parquet")
+    table = table.replace_schema_metadata(None)
+    inputs = {f.stem: (fp.digest if (fp := store.read_fingerprint(f)) else "none") for f in files}
+    store.write_table_atomic(table, Path(out_dir) / "scenarios.parquet",
+                             Fingerprint("scenarios", inputs=inputs))
     return table.to_pandas()
 
 
@@ -103,22 +221,38 @@ def _say(msg: str) -> None:
 
 def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
                 scenarios: list[Scenario] | None = None, progress: bool = True,
-                scheduler: str | None = None) -> pd.DataFrame:
+                scheduler: str | None = None, rerun_stale: bool = False) -> pd.DataFrame:
     """Run (or resume) every scenario of ``wf`` and return the scenario table.
+
+    Holds the folder's lock; checks every stored scenario's fingerprint first (``plan``:
+    stale ones raise ``StaleError`` unless ``rerun_stale``).
 
     ``scenarios`` overrides the workflow's grid (used by travel-time normalisation). With
     ``scheduler`` the scenarios run as tasks on that dask distributed cluster (each in its own
     child process on the worker); the workers must see ``out_dir`` under the same path."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    store.remove_stale_temporaries(out_dir)
-    write_manifest(wf, out_dir, "traffic")
+    out_dir = store.resolve_out(out_dir)
+    with store.output_lock(out_dir):
+        return _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_stale)
+
+
+def _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_stale):
     grid = scenarios if scenarios is not None else scenarios_of(wf)
-    todo = [sc for sc in grid if not is_done(out_dir, sc.scenario_id)]
-    n_all, n_skip = len(grid), len(grid) - len(todo)
+    todo, stored = plan(wf, out_dir, grid, rerun_stale)  # before anything is written
+    store.remove_stale_temporaries(out_dir)
+    entries: dict[str, Fingerprint] = {}
+    for sid, fp in stored.items():
+        entries.update(_partition_entries(sid, fp))
+    write_manifest(wf, out_dir, "traffic", entries)
+    grid_ids = {sc.scenario_id for sc in grid}
+    n_all = len(grid)
+    n_skip = n_all - sum(sc.scenario_id in grid_ids for sc in todo)
     if progress:
         _say(f"traffic: {n_all} scenarios, {n_skip} already done, {len(todo)} to run "
              f"-> {out_dir}")
+
+    def finished_one(sc: Scenario) -> None:
+        store.update_manifest(out_dir, _partition_entries(sc.scenario_id, fingerprint(wf, sc)))
+
     workers = workers or wf.study.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(todo) or 1))
     t0 = time.perf_counter()
@@ -126,11 +260,12 @@ def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
     if todo and scheduler:
         from distributed import Client, as_completed
 
-        with Client(scheduler) as client:
+        with Client(scheduler, timeout=CONNECT_TIMEOUT_S) as client:
             futs = {client.submit(_run_one_isolated, wf, sc, out_dir, pure=False, retries=2): sc
                     for sc in todo}
             for fut in as_completed(futs):
                 row = fut.result()
+                finished_one(futs[fut])
                 done += 1
                 if progress:
                     _say(f"  [{n_skip + done}/{n_all}] {futs[fut].scenario_id}: "
@@ -146,7 +281,12 @@ def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
                     finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for fut in finished:
                         sc = futures[fut]
-                        row = fut.result()  # a failed scenario stops the stage loudly
+                        try:
+                            row = fut.result()
+                        except Exception as exc:  # a failed scenario stops the stage loudly
+                            raise PipelineError(f"traffic: scenario {sc.scenario_id} failed: "
+                                                f"{type(exc).__name__}: {exc}") from exc
+                        finished_one(sc)
                         done += 1
                         if progress:
                             el = time.perf_counter() - t0
