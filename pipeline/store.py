@@ -287,7 +287,11 @@ def output_lock(root: Path) -> Iterator[None]:
             _HELD[key][1] -= 1
         return
     path = Path(root) / ".lock"
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:  # a read-only folder (root passes os.access, not the kernel)
+        raise InputError(f"{root}: cannot write in the output folder ({e.strerror}); fix "
+                         f"its permissions or choose another --out") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

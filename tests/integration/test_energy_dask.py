@@ -229,19 +229,26 @@ def test_rows_reconcile_with_vehicles_times_powertrains_and_rerun_skips(cluster,
             for s in counts} == mtimes
     pd.testing.assert_frame_equal(again, fleet)
 
-    # Re-simulated trajectories make their scenario's energy stale: only it is evaluated again.
-    traj = store.partition_path(tmp_path, "trajectories", "f1800-p50")
-    later = mtimes["f1800-p50"] + 10**9
-    os.utime(traj, ns=(later, later))
-    run_energy(wf, tmp_path, scheduler=addr, progress=False,
-               fmu_paths=_models())
+    # Changed trajectories (one vehicle fewer) make their scenario's energy stale: the rerun
+    # refuses and writes nothing; with rerun_stale only that scenario is evaluated again.
+    traj = store.read_partition(tmp_path, "trajectories", "f1800-p50")
+    traj = traj[traj.vehicle_id != "bad-nan"].drop(columns="scenario_id")
+    store.write_partition(tmp_path, "trajectories", "f1800-p50",
+                          pa.Table.from_pandas(traj, preserve_index=False))
+    from pipeline.errors import StaleError
+    with pytest.raises(StaleError, match=r"energy partitions \(e.g. f1800-p50\).*inputs"):
+        run_energy(wf, tmp_path, scheduler=addr, progress=False, fmu_paths=_models())
+    now = {s: store.partition_path(tmp_path, "energy", s).stat().st_mtime_ns for s in counts}
+    assert now == mtimes
+    run_energy(wf, tmp_path, scheduler=addr, progress=False, fmu_paths=_models(),
+               rerun_stale=True)
     now = {s: store.partition_path(tmp_path, "energy", s).stat().st_mtime_ns for s in counts}
     assert now["f1800-p0"] == mtimes["f1800-p0"] and now["f1800-p50"] != mtimes["f1800-p50"]
+    redone = store.read_partition(tmp_path, "energy", "f1800-p50")
+    assert len(redone) == (counts["f1800-p50"] - 1) * 3
 
 
 def test_real_fmus(cluster, tmp_path):
-    pytest.importorskip("pipeline.energy.fmu_runner")
-    pytest.importorskip("pipeline.fmus")
     addr, _ = cluster
     wf = load_workflow(None, ["energy.vehicles_per_task=5"])
     table = synthetic_traces(8, seed=5)

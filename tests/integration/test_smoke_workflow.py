@@ -15,8 +15,11 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_smoke_study_end_to_end(tmp_path):
     out = tmp_path / "smoke"
+    # Normalisation on with one trial: the CAV scenario then comes from the search (same cost
+    # as running it directly), so the normalisation path is exercised end to end too.
     cmd = [sys.executable, "-m", "pipeline.cli", "run", "study", "-w",
-           str(ROOT / "workflows" / "smoke.toml"), "--out", str(out), "--workers", "2", "-q"]
+           str(ROOT / "workflows" / "smoke.toml"), "--out", str(out), "--workers", "2", "-q",
+           "--set", "normalisation.enabled=true", "--set", "normalisation.max_iterations=1"]
     subprocess.run(cmd, check=True, cwd=ROOT, timeout=900)
     scen = pd.read_parquet(out / "scenarios.parquet")
     assert set(scen["penetration"]) == {0.0, 0.5}
@@ -36,6 +39,16 @@ def test_smoke_study_end_to_end(tmp_path):
     assert cv.between(2.0, 20.0).all()
     assert (out / "fleet.parquet").exists()
     assert (out / "report" / "index.md").exists()
-    norm = pd.read_parquet(out / "normalisation.parquet") if (out / "normalisation.parquet").exists() else None
-    if norm is not None:
-        assert len(norm) == len(scen)
+    norm = pd.read_parquet(out / "normalisation.parquet").set_index("scenario_id")
+    assert sorted(norm.index) == sorted(scen["scenario_id"])
+    t = scen.set_index("scenario_id")["mean_travel_time_s"]
+    ref, cav = "f1500_p000_s1_human", "f1500_p050_s1_mpc"
+    assert norm.loc[ref, "note"] == "reference" and norm.loc[ref, "travel_time_change"] == 0.0
+    assert norm.loc[cav, "iterations"] == 1
+    # the accepted trial is the CAV scenario of the main dataset; its change is T / T0 - 1
+    assert norm.loc[cav, "travel_time_change"] == pytest.approx(t[cav] / t[ref] - 1, rel=1e-9)
+    assert bool(norm.loc[cav, "converged"]) == (abs(t[cav] / t[ref] - 1) <= 0.02)
+    manifest = store.read_json(out / "manifest.json")
+    for sid in scen["scenario_id"]:
+        fp = store.read_fingerprint(store.partition_path(out, "energy", sid))
+        assert manifest["partitions"][f"energy/scenario_id={sid}"]["digest"] == fp.digest

@@ -13,6 +13,7 @@ import pytest
 
 from pipeline import store
 from pipeline.config import load_workflow
+from pipeline.errors import StaleError
 from pipeline.schema import SCENARIO, TRAJECTORY
 from pipeline.traffic.stage import run_traffic
 
@@ -67,8 +68,11 @@ def test_rerun_skips_finished_scenarios(tmp_path):
 
 def test_other_config_in_same_folder_is_refused(tmp_path):
     run_traffic(_wf(), tmp_path, progress=False)
-    with pytest.raises(RuntimeError, match="different configuration"):
+    part = store.partition_path(tmp_path, "trajectories", "f1800_p000_s1_human")
+    before = part.read_bytes()
+    with pytest.raises(StaleError, match=r"road.boundary_m=500.0, this run has 400.0"):
         run_traffic(_wf(["road.boundary_m=400"]), tmp_path, progress=False)
+    assert part.read_bytes() == before
 
 
 def test_killed_run_resumes_without_loss_or_duplicates(tmp_path):
@@ -94,7 +98,7 @@ def test_killed_run_resumes_without_loss_or_duplicates(tmp_path):
     ref = tmp_path / "ref"
     subprocess.run(args + ["--out", str(ref)], check=True, capture_output=True)
     assert store.list_partitions(out, "trajectories") == store.list_partitions(ref, "trajectories")
-    assert not list(out.rglob("*.tmp"))
+    assert not list(out.rglob("*.pipeline-tmp"))
     a = store.read_dataset(out, "trajectories").sort_values(["scenario_id", "time_s", "vehicle_id"])
     b = store.read_dataset(ref, "trajectories").sort_values(["scenario_id", "time_s", "vehicle_id"])
     pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True))
@@ -139,10 +143,12 @@ def test_sigterm_stops_the_workers_and_keeps_finished_work(tmp_path):
         time.sleep(0.05)
     time.sleep(0.5)
     children = parent.children(recursive=True)
+    # The check below means something only if SUMO workers were running when we stopped it.
+    assert len(children) >= 2, "no worker processes were started before SIGTERM"
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "resume" in err
     gone, alive = psutil.wait_procs(children, timeout=10)
     assert not alive, [p.pid for p in alive]
-    assert not list(tmp_path.rglob("*.tmp"))
+    assert not list(tmp_path.rglob("*.pipeline-tmp"))

@@ -18,6 +18,9 @@ FLOWS = (1000.0, 2000.0)
 PENS = (0.0, 0.5, 1.0)
 SEEDS = (1, 2)
 POWERTRAINS = ("cv", "ev", "hev")
+# Student's t 97.5 % quantiles by degrees of freedom, from a printed t-table (NIST/SEMATECH
+# e-Handbook 1.3.6.7.2), so expected intervals do not come from the code under test.
+T_975 = {1: 12.706205, 2: 4.302653}
 DURATION_S = 300.0
 N_VEH = 8
 CONFIG = {"road": {"length_m": 3650.0, "boundary_m": 500.0, "cell_length_m": 50.0,
@@ -176,7 +179,10 @@ def test_report_writes_every_file_and_hand_checked_numbers(tmp_path):
     r = tt[(tt["flow_vph"] == 1000.0) & (tt["penetration"] == 1.0)].iloc[0]
     by_seed = [100 * ((160 * 1.1 * 0.97 + s) / (160 * 1.1 + s) - 1) for s in SEEDS]
     assert r["travel_time_change_pct_mean"] == pytest.approx(np.mean(by_seed))
-    assert r["travel_time_change_pct_ci"] == pytest.approx(mean_ci(by_seed)[1])
+    # Two seeds: s = |x1 - x2| / sqrt(2), half-width t s / sqrt(2) = t |x1 - x2| / 2, with t
+    # from a printed table (not from the code under test).
+    assert r["travel_time_change_pct_ci"] == pytest.approx(
+        T_975[1] * abs(by_seed[0] - by_seed[1]) / 2, rel=1e-6)
 
 
 def test_missing_energy_is_reported_not_raised(tmp_path):
@@ -208,7 +214,8 @@ def test_controllers_side_by_side(tmp_path):
 
 def test_mean_ci_and_nearest_penetrations():
     m, h, n = mean_ci([1.0, 2.0, 3.0, float("nan")])
-    assert (m, n) == (2.0, 3) and h == pytest.approx(stats.t.ppf(0.975, 2) / math.sqrt(3))
+    # s = 1 for (1, 2, 3): half-width = t(0.975, 2) / sqrt(3) = 4.302653 / 1.732051
+    assert (m, n) == (2.0, 3) and h == pytest.approx(2.484138, rel=1e-6)
     assert math.isnan(mean_ci([5.0])[1])
     assert nearest_penetrations([0.0, 0.5, 1.0]) == [0.0, 0.5, 1.0]
     assert nearest_penetrations([0.0, 0.1, 0.3, 0.7, 0.9, 1.0]) == [0.0, 0.3, 0.7, 1.0]

@@ -1,0 +1,503 @@
+"""The bad-input corpus: careless edits, damaged files and wrong flags, each through the CLI.
+
+Every case asserts the exit code (``pipeline.errors.ExitCode``), the one-line message (no
+traceback) and what happened to the data already in the output folder: unchanged (a hash of
+every file before and after) or correctly recomputed. The shared fixture is one small real
+study made once per session (SUMO all-human at 1500 veh/h, 150 s measured, and the energy of
+its vehicles through the real FMUs); each case works on a copy of it.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow as pa
+import pytest
+
+from pipeline import store
+from pipeline.cli import main
+from pipeline.errors import ExitCode
+
+pytestmark = pytest.mark.integration
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = str(ROOT / "workflows" / "smoke.toml")
+BASE = ["--set", "study.penetrations=[0.0]", "--set", "study.duration_s=150"]
+SID = "f1500_p000_s1_human"
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, str]:
+    """``pipeline ARGV`` in this process; (exit code, stderr)."""
+    capsys.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse usage errors
+        code = e.code
+    return int(code), capsys.readouterr().err
+
+
+def one_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert "Traceback" not in err, err
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    """Hash of every file under ``root`` (the lock file's pid aside)."""
+    if not root.exists():
+        return {}
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".lock"}
+
+
+@pytest.fixture(scope="session")
+def base_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bad-inputs") / "base"
+    for stage in ("traffic", "energy"):
+        code = main(["run", stage, "-w", SMOKE, *BASE, "--out", str(out), "--workers", "2",
+                     "-q"])
+        assert code == ExitCode.OK, stage
+    return out
+
+
+@pytest.fixture
+def run_dir(base_run, tmp_path) -> Path:
+    out = tmp_path / "run"
+    shutil.copytree(base_run, out)
+    return out
+
+
+# ---- config and CLI errors: exit 2, one line, nothing written --------------------------------
+
+def _write(tmp: Path, name: str, data: bytes | str) -> str:
+    p = tmp / name
+    p.write_bytes(data if isinstance(data, bytes) else data.encode())
+    return str(p)
+
+
+INPUT_CASES = {
+    # id: (argv builder(tmp) -> argv tail after "run <stage>", stage, message regex)
+    "workflow-is-a-folder": (lambda t: ["-w", str(t)], "traffic", r"is a folder"),
+    "workflow-not-utf8": (lambda t: ["-w", _write(t, "w.toml", b"\xff\xfe[study]\n")],
+                          "traffic", r"not a UTF-8 text file"),
+    "workflow-missing": (lambda t: ["-w", str(t / "nope.toml")], "traffic",
+                         r"workflow file not found"),
+    "workflow-bad-toml": (lambda t: ["-w", _write(t, "w.toml", "[study\n")], "traffic",
+                          r"not valid TOML"),
+    "unknown-section": (lambda t: ["-w", _write(t, "w.toml", "[stduy]\nname='x'\n")],
+                        "traffic", r"unknown section \[stduy\]"),
+    "unknown-key": (lambda t: ["-w", SMOKE, "--set", "study.durations_s=60"], "traffic",
+                    r"unknown key 'study.durations_s'"),
+    "wrong-type": (lambda t: ["-w", SMOKE, "--set", 'study.duration_s="long"'], "traffic",
+                   r"'study.duration_s' must be a number"),
+    "out-of-range": (lambda t: ["-w", SMOKE, "--set", "study.duration_s=1"], "traffic",
+                     r"'study.duration_s' = 1.0 is out of range"),
+    "not-finite": (lambda t: ["-w", SMOKE, "--set", "study.duration_s=nan"], "traffic",
+                   r"must be finite"),
+    "flows-same-id": (lambda t: ["-w", SMOKE, "--set", "study.flows_vph=[1500.2,1500.4]"],
+                      "traffic", r"1500.2 and 1500.4, which give the same scenario id"),
+    "penetrations-same-id": (lambda t: ["-w", SMOKE, "--set", "study.penetrations=[0.501,0.504]"],
+                             "traffic", r"0.501 and 0.504, which give the same scenario id"),
+    "duplicate-flows": (lambda t: ["-w", SMOKE, "--set", "study.flows_vph=[1500,1500]"],
+                        "traffic", r"duplicate entries"),
+    "empty-list": (lambda t: ["-w", SMOKE, "--set", "study.flows_vph=[]"], "traffic",
+                   r"must be a non-empty list"),
+    "bool-as-string": (lambda t: ["-w", SMOKE, "--set", 'normalisation.enabled="false"'],
+                       "study", r"'normalisation.enabled' must be true or false"),
+    "boundary-too-large": (lambda t: ["-w", SMOKE, "--set", "road.boundary_m=2000"], "traffic",
+                           r"'road.boundary_m' = 2000.0 leaves no control volume"),
+    "headway-below-reaction": (lambda t: ["-w", SMOKE, "--set", "humans.cc1_shift_s=0.2"],
+                               "traffic", r"humans.cc1_shift_s' = 0.2 is below"),
+    "bad-override-syntax": (lambda t: ["-w", SMOKE, "--set", "duration"], "traffic",
+                            r"override 'duration': expected section.key=value"),
+    "unknown-powertrain": (lambda t: ["-w", SMOKE, "--set", 'energy.powertrains=["fcev"]'],
+                           "energy", r"'energy.powertrains' = 'fcev' is not allowed"),
+    "mpc-unknown-key": (lambda t: ["-w", SMOKE, "--set", "mpc.horizon=3"], "traffic",
+                        r"unknown key 'mpc.horizon'"),
+    "workers-negative": (lambda t: ["-w", SMOKE, "--workers", "-2"], "energy",
+                         r"--workers -2: expected a whole number >= 1"),
+    "workers-zero": (lambda t: ["-w", SMOKE, "--workers", "0"], "traffic",
+                     r"--workers 0: expected a whole number >= 1"),
+    "workers-text": (lambda t: ["-w", SMOKE, "--workers", "two"], "traffic",
+                     r"--workers 'two': expected a whole number"),
+    "scheduler-not-a-url": (lambda t: ["-w", SMOKE, "--scheduler", "notaurl"], "study",
+                            r"--scheduler 'notaurl': expected a dask scheduler address"),
+    "scheduler-bad-port": (lambda t: ["-w", SMOKE, "--scheduler", "tcp://localhost:99999"],
+                           "energy", r"expected a dask scheduler address"),
+    "out-empty": (lambda t: ["-w", SMOKE, "--out", ""], "traffic",
+                  r"--out: empty output folder name"),
+    "out-is-a-file": (lambda t: ["-w", SMOKE, "--out", _write(t, "f.txt", "mine")], "traffic",
+                      r"f.txt: --out is an existing file, not a folder"),
+    "energy-without-traffic": (lambda t: ["-w", SMOKE, "--out", str(t / "new")], "energy",
+                               r"new: no such output folder \(run the traffic stage first\)"),
+    "no-workflow-flag": (lambda t: ["--out", str(t / "o")], "traffic",
+                         r"the following arguments are required: --workflow"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(INPUT_CASES))
+def test_input_error_is_one_line_exit_2_nothing_written(case, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    build, stage, pattern = INPUT_CASES[case]
+    argv = build(tmp_path)
+    if "--out" not in argv:
+        argv += ["--out", str(tmp_path / "out")]
+    before = snapshot(tmp_path)
+    code, err = run_cli(["run", stage, *argv, "-q"], capsys)
+    assert code == ExitCode.INPUT, err
+    assert re.search(pattern, one_line(err)), err
+    assert snapshot(tmp_path) == before
+    assert not (tmp_path / "out").exists()
+
+
+def test_unreachable_scheduler_fails_fast(tmp_path, capsys):
+    t0 = time.perf_counter()
+    code, err = run_cli(["run", "study", "-w", SMOKE, "--scheduler", "tcp://127.0.0.1:1",
+                         "--out", str(tmp_path / "out"), "-q"], capsys)
+    assert code == ExitCode.INPUT
+    assert "no dask scheduler answered within 5 s" in one_line(err)
+    assert time.perf_counter() - t0 < 20  # dask's default: 30 s and a long traceback
+    assert not (tmp_path / "out").exists()
+
+
+def test_home_in_study_out_is_expanded(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path)
+    code, err = run_cli(["run", "energy", "-w", SMOKE, "--set", 'study.out="~/x"', "-q"], capsys)
+    assert code == ExitCode.INPUT
+    assert f"{tmp_path / 'home' / 'x'}: no such output folder" in one_line(err)
+    assert not (tmp_path / "~").exists()
+
+
+def test_read_only_output_folder(tmp_path, capsys):
+    if os.geteuid() == 0:  # root ignores permission bits; sysfs refuses new files even to root
+        target = Path("/sys/kernel")
+    else:
+        target = tmp_path / "ro"
+        target.mkdir()
+        target.chmod(0o555)
+    before = snapshot(tmp_path)
+    code, err = run_cli(["run", "traffic", "-w", SMOKE, "--out", str(target), "-q"], capsys)
+    assert code == ExitCode.INPUT
+    line = one_line(err)
+    assert str(target) in line and ("not writable" in line or "cannot write" in line), line
+    assert snapshot(tmp_path) == before
+
+
+def test_unknown_plot_scenario_and_report_without_folder(tmp_path, run_dir, capsys):
+    code, err = run_cli(["plot", "--out", str(run_dir), "-s", "f9999_p000_s1_human"], capsys)
+    assert code == ExitCode.INPUT and "no scenario 'f9999_p000_s1_human'" in one_line(err)
+    code, err = run_cli(["report", "--out", str(tmp_path / "nothing")], capsys)
+    assert code == ExitCode.INPUT and "no such output folder" in one_line(err)
+    assert not (tmp_path / "nothing").exists()
+
+
+# ---- staleness: changed settings on an existing folder -------------------------------------
+
+STALE_CASES = {
+    # id: (stage, overrides, message regex)
+    "energy-boundary": ("energy", ["road.boundary_m=100"],
+                        r"trajectories \(e.g. f1500_p000_s1_human\) were made with "
+                        r"road.boundary_m=500.0, this run has 100.0; rerun the traffic stage"),
+    "energy-powertrains": ("energy", ['energy.powertrains=["cv"]'],
+                           r"energy partitions .* were made with energy.powertrains="
+                           r"\[\"cv\",\"ev\",\"hev\"\], this run has \[\"cv\"\]"),
+    "energy-min-duration": ("energy", ["energy.min_duration_s=30"],
+                            r"energy.min_duration_s=20.0, this run has 30.0.*; rerun with "
+                            r"--rerun-stale to recompute the 1 stale partition"),
+    "energy-ramp": ("energy", ["energy.ramp_accel_mps2=2.0"],
+                    r"energy.ramp_accel_mps2=1.5, this run has 2.0"),
+    "traffic-duration": ("traffic", ["study.duration_s=160"],
+                         r"traffic partitions .* study.duration_s=150.0, this run has 160.0"),
+    "traffic-human-param": ("traffic", ["humans.cc2_m=5.0"],
+                            r"humans.cc2_m=4.0, this run has 5.0"),
+    "traffic-vehicle": ("traffic", ["vehicle.accel_b1=2.2"],
+                        r"vehicle.accel_b1=2.0, this run has 2.2"),
+    "study-powertrains": ("study", ['energy.powertrains=["cv","ev"]'],
+                          r"energy partitions .* energy.powertrains="),
+    "study-seed-other-settings": ("study", ["study.seeds=[1,2]", "road.speed_limit_mps=25"],
+                                  r"traffic partitions .* road.speed_limit_mps=24.5872, this "
+                                  r"run has 25.0"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(STALE_CASES))
+def test_changed_settings_stop_with_stale_and_write_nothing(case, run_dir, capsys):
+    stage, overrides, pattern = STALE_CASES[case]
+    sets = [a for o in overrides for a in ("--set", o)]
+    before = snapshot(run_dir)
+    code, err = run_cli(["run", stage, "-w", SMOKE, *BASE, *sets, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.STALE, err
+    assert re.search(pattern, one_line(err)), err
+    assert snapshot(run_dir) == before
+
+
+def test_deleted_manifest_still_detects_stale_traffic(run_dir, capsys):
+    (run_dir / "manifest.json").unlink()
+    before = snapshot(run_dir)
+    code, err = run_cli(["run", "traffic", "-w", SMOKE, *BASE, "--set", "study.duration_s=100",
+                         "--out", str(run_dir), "-q"], capsys)
+    assert code == ExitCode.STALE
+    assert "study.duration_s=150.0, this run has 100.0" in one_line(err)
+    assert snapshot(run_dir) == before
+
+
+def test_unchanged_rerun_and_irrelevant_key_change_keep_everything(run_dir, capsys):
+    before = snapshot(run_dir)
+    data = {k: v for k, v in before.items() if k != "manifest.json"}
+    for extra in ([], ["--set", "energy.vehicles_per_task=7"], ["--set", "road.cell_time_s=20"]):
+        code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, *extra, "--out", str(run_dir),
+                             "-q"], capsys)
+        assert code == ExitCode.OK, err
+        after = snapshot(run_dir)
+        assert {k: v for k, v in after.items() if k not in ("manifest.json",)} == data
+
+
+def test_rerun_stale_recomputes_exactly_the_stale_partitions(run_dir, capsys):
+    traj = snapshot(run_dir / "trajectories")
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--set", 'energy.powertrains=["cv"]',
+                         "--rerun-stale", "--out", str(run_dir), "-q"], capsys)
+    assert code == ExitCode.OK, err
+    energy = store.read_partition(run_dir, "energy", SID)
+    assert set(energy["powertrain"]) == {"cv"}
+    fp = store.read_fingerprint(store.partition_path(run_dir, "energy", SID))
+    assert fp.config["energy.powertrains"] == ["cv"]
+    manifest = store.read_json(run_dir / "manifest.json")
+    assert manifest["partitions"][f"energy/scenario_id={SID}"]["digest"] == fp.digest
+    assert manifest["config"]["energy"]["powertrains"] == ["cv"]
+    assert snapshot(run_dir / "trajectories") == traj  # the inputs were not touched
+
+
+def test_fingerprints_in_metadata_and_manifest(run_dir):
+    manifest = store.read_json(run_dir / "manifest.json")
+    for rel in (f"trajectories/scenario_id={SID}", f"energy/scenario_id={SID}"):
+        fp = store.read_fingerprint(run_dir / rel / store.PART_NAME)
+        assert manifest["partitions"][rel]["digest"] == fp.digest
+    traj = store.read_fingerprint(store.partition_path(run_dir, "trajectories", SID))
+    energy = store.read_fingerprint(store.partition_path(run_dir, "energy", SID))
+    assert traj.config["study.duration_s"] == 150.0 and traj.scenario["flow_vph"] == 1500.0
+    assert "energy.powertrains" not in traj.config  # traffic does not depend on energy keys
+    assert energy.inputs["trajectories"] == traj.digest
+    assert set(energy.fmus) == {"cv", "ev", "hev"} and energy.code["sources"]
+    fleet = store.read_fingerprint(run_dir / "fleet.parquet")
+    assert fleet.inputs == {SID: energy.digest}
+
+
+# ---- damaged files -------------------------------------------------------------------------
+
+def _flip_middle(path: Path, n: int = 64) -> None:
+    b = bytearray(path.read_bytes())
+    mid = len(b) // 3
+    for i in range(mid, mid + n):
+        b[i] ^= 0x5A
+    path.write_bytes(bytes(b))
+
+
+def test_corrupt_trajectory_page_is_quarantined_and_recomputed(run_dir, capsys):
+    traj = store.partition_path(run_dir, "trajectories", SID)
+    good = store.read_partition(run_dir, "trajectories", SID)
+    good_energy = store.read_partition(run_dir, "energy", SID)
+    shutil.rmtree(store.partition_dir(run_dir, "energy", SID))  # energy must read it again
+    _flip_middle(traj)
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.CORRUPT, err
+    line = one_line(err)
+    assert str(traj) in line and "checksum" in line and "quarantine" in line, line
+    assert not traj.exists() and list((run_dir / "quarantine").rglob("part-0.parquet.*"))
+    assert not store.has_partition(run_dir, "energy", SID)  # no rows from damaged bytes
+    # the next run recomputes the scenario: same trajectories as before the damage
+    code, err = run_cli(["run", "traffic", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.OK, err
+    again = store.read_partition(run_dir, "trajectories", SID)
+    assert again.equals(good)
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.OK, err
+    cols = ["vehicle_id", "powertrain", "status", "distance_m", "energy_mj"]
+    assert store.read_partition(run_dir, "energy", SID)[cols].equals(good_energy[cols])
+
+
+def test_corrupt_energy_partition_is_quarantined_then_recomputed(run_dir, capsys):
+    path = store.partition_path(run_dir, "energy", SID)
+    good = store.read_partition(run_dir, "energy", SID)
+    _flip_middle(path)
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.CORRUPT, err
+    assert str(path) in one_line(err) and not path.exists()
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.OK, err
+    again = store.read_partition(run_dir, "energy", SID)
+    cols = ["vehicle_id", "powertrain", "status", "distance_m", "energy_mj"]
+    assert again[cols].equals(good[cols])
+
+
+def test_truncated_trajectory_footer_is_recomputed_by_traffic(run_dir, capsys):
+    traj = store.partition_path(run_dir, "trajectories", SID)
+    good = store.read_partition(run_dir, "trajectories", SID)
+    traj.write_bytes(traj.read_bytes()[:-100])
+    code, err = run_cli(["run", "traffic", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.OK, err
+    assert "corrupt Parquet file" in one_line(err) and "moved to" in err
+    assert store.read_partition(run_dir, "trajectories", SID).equals(good)
+
+
+def test_corrupt_manifest_is_moved_aside_and_rebuilt(run_dir, capsys):
+    data = {k: v for k, v in snapshot(run_dir).items() if k != "manifest.json"}
+    (run_dir / "manifest.json").write_text("{not json")
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.OK, err
+    assert "not a valid manifest" in one_line(err)
+    after = snapshot(run_dir)
+    assert {k: v for k, v in after.items()
+            if k != "manifest.json" and not k.startswith("quarantine")} == data
+    manifest = store.read_json(run_dir / "manifest.json")
+    assert f"energy/scenario_id={SID}" in manifest["partitions"]
+    assert f"trajectories/scenario_id={SID}" in manifest["partitions"]
+    assert list((run_dir / "quarantine").glob("manifest.json.*"))
+
+
+# ---- failed rows: which are retried ----------------------------------------------------------
+
+def _set_first_status(run_dir: Path, status: str) -> None:
+    path = store.partition_path(run_dir, "energy", SID)
+    fp = store.read_fingerprint(path)
+    table = store.read_table(path, partitioning=None)
+    st = table.column("status").to_pylist()
+    st[0] = status
+    table = table.set_column(table.schema.get_field_index("status"), "status",
+                             pa.array(st, pa.string()))
+    store.write_table_atomic(table.replace_schema_metadata(None), path, fp)
+
+
+def test_model_error_rows_are_retried(run_dir, capsys):
+    good = store.read_partition(run_dir, "energy", SID)
+    _set_first_status(run_dir, "failed: cv model error: RuntimeError: worker ran out of memory")
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.OK, err
+    assert "evaluated again" in one_line(err)
+    assert store.read_partition(run_dir, "energy", SID)["status"].equals(good["status"])
+
+
+def test_data_failure_rows_are_kept_and_give_rows_failed(run_dir, capsys):
+    _set_first_status(run_dir, "failed: NaN in speed_mps")
+    before = snapshot(run_dir / "energy")
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.ROWS_FAILED, err
+    assert "1 vehicle-powertrain row(s) failed" in one_line(err)
+    assert snapshot(run_dir / "energy") == before  # deterministic: not recomputed
+
+
+# ---- output folder: ours only where we wrote it ----------------------------------------------
+
+def test_cleanup_removes_only_our_temporaries(run_dir, capsys):
+    ours = store.partition_dir(run_dir, "trajectories", SID) / (
+        ".part-0.parquet." + "ab" * 16 + ".pipeline-tmp")
+    ours.write_bytes(b"half a partition")
+    theirs = [run_dir / ".notes.tmp", run_dir / "analysis.tmp",
+              store.partition_dir(run_dir, "energy", SID) / ".draft.tmp",
+              run_dir / "mine" / (".x." + "cd" * 16 + ".pipeline-tmp")]
+    for p in theirs:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text("user data")
+    code, err = run_cli(["run", "traffic", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.OK, err
+    assert not ours.exists()
+    assert all(p.read_text() == "user data" for p in theirs)
+
+
+def test_second_run_on_a_locked_folder_exits_at_once(run_dir, capsys):
+    holder = subprocess.Popen(
+        [sys.executable, "-c",
+         "import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
+         "fcntl.flock(fd, fcntl.LOCK_EX); os.ftruncate(fd, 0); "
+         "os.write(fd, str(os.getpid()).encode()); print('held', flush=True); time.sleep(60)",
+         str(run_dir / ".lock")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = snapshot(run_dir)
+        t0 = time.perf_counter()
+        code, err = run_cli(["run", "study", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                            capsys)
+        assert code == ExitCode.LOCKED, err
+        assert f"in use by another run (pid {holder.pid})" in one_line(err)
+        assert time.perf_counter() - t0 < 5
+        assert snapshot(run_dir) == before
+    finally:
+        holder.kill()
+        holder.wait()
+    fd = os.open(run_dir / ".lock", os.O_RDWR)  # released when the holder died
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    os.close(fd)
+
+
+def test_orphan_energy_partition_is_refused(run_dir, capsys):
+    shutil.copytree(store.partition_dir(run_dir, "energy", SID),
+                    store.partition_dir(run_dir, "energy", "f9999_p000_s1_human"))
+    before = snapshot(run_dir)
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.STALE
+    assert "energy/scenario_id=f9999_p000_s1_human" in one_line(err)
+    assert snapshot(run_dir) == before
+
+
+def test_foreign_trajectories_in_the_folder_are_stale_for_traffic(run_dir, capsys):
+    table = store.read_table(store.partition_path(run_dir, "trajectories", SID),
+                             partitioning=None)
+    store.write_partition(run_dir, "trajectories", "f1500_p000_s1_human",
+                          table.replace_schema_metadata(None))  # no fingerprint
+    before = snapshot(run_dir)
+    code, err = run_cli(["run", "traffic", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.STALE
+    assert "without a fingerprint" in one_line(err)
+    assert snapshot(run_dir) == before
+
+
+# ---- kill and resume -------------------------------------------------------------------------
+
+def test_killed_traffic_run_resumes_to_the_same_data(run_dir, tmp_path):
+    """SIGKILL the CLI (whole process group) after its first new scenario, rerun: the folder
+    ends with every scenario once, the old one untouched, nothing half-written."""
+    old = snapshot(store.partition_dir(run_dir, "trajectories", SID))
+    args = [sys.executable, "-m", "pipeline.cli", "run", "traffic", "-w", SMOKE, *BASE,
+            "--set", "study.flows_vph=[1500,1300,1100]", "--workers", "1", "-q",
+            "--out", str(run_dir)]
+    proc = subprocess.Popen(args, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((run_dir / "scenarios").glob("*.parquet"))) < 2:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_at_kill = len(store.list_partitions(run_dir, "trajectories"))
+    assert 2 <= n_at_kill < 4, "kill came too late to test resume"
+    r = subprocess.run(args, capture_output=True, text=True)
+    assert r.returncode == ExitCode.OK, r.stderr
+    assert store.list_partitions(run_dir, "trajectories") == [
+        "f1100_p000_s1_human", "f1300_p000_s1_human", SID]
+    assert snapshot(store.partition_dir(run_dir, "trajectories", SID)) == old
+    assert not list(run_dir.rglob("*.pipeline-tmp"))
+    manifest = store.read_json(run_dir / "manifest.json")
+    for sid in store.list_partitions(run_dir, "trajectories"):
+        fp = store.read_fingerprint(store.partition_path(run_dir, "trajectories", sid))
+        assert manifest["partitions"][f"trajectories/scenario_id={sid}"]["digest"] == fp.digest
