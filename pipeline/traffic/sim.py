@@ -84,7 +84,7 @@ def _make_controllers(wf: Workflow, sc: scn.Scenario, rng: np.random.Generator):
     from pipeline.control.mpc import make_mpc
 
     settings = mpc_settings(wf)
-    channel = PlanChannel(rng)
+    channel = PlanChannel(rng, step_s=wf.road.step_s)
     return (lambda vid: make_mpc(settings, vid)), channel
 
 

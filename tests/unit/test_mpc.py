@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-import pipeline.control.mpc as mpc
 from pipeline.control.base import LeaderInfo, Plan, VehicleState
 from pipeline.control.comm import PlanChannel
 from pipeline.control.mpc import (
@@ -22,7 +21,9 @@ from pipeline.control.mpc import (
     position_sigma,
     powertrain_max_accel,
     predict_constant_accel,
+    QPStatus,
 )
+from pipeline.control.mpc.osqp_backend import ModeWorkspace
 from pipeline.control.stringsim import constant_speed, hard_braking, simulate_string, sinusoid
 
 S = MPCSettings()
@@ -108,15 +109,20 @@ def test_s_alpha_matches_closed_form():
         sigma_s = params.accel_sigma_mps2 * t**2 / 2
         np.testing.assert_allclose(position_sigma(n, 1.0, params.accel_sigma_mps2), sigma_s, atol=1e-12)
         np.testing.assert_allclose(chance_margin(params, S), sigma_s * norm.ppf(alpha), atol=1e-12)
-    # ... and the controller's gap bound is s_r_mean - margin - d_m (PV accelerating: no floor).
+    # ... and the controller's gap bound is s_r_mean - margin - d_m, every term by hand: PV 40 m
+    # ahead at 20 m/s accelerating at 0.5 m/s^2 (no saturation below 30 m/s within 16 s), so
+    # s_r = 40 + 20 t + t^2/4; sigma_A = 0.5 -> sigma_s = t^2/4; the braking floor (PV at
+    # 7 m/s^2 from 20 m/s: 40 + 20 tau - 3.5 tau^2, tau = min(t, 20/7)) lies below s_alpha.
     ctrl = make_mpc(S, "ego")
     ego = VehicleState(0.0, 20.0, 0.0)
     ctrl.step(0.0, ego, leader_at(40.0, 20.0, 0.5, ego_pos=0.0), 30.0)
     ws = ctrl._ws["anticipative"]
-    qp = ws.qp
-    s_r, _ = predict_constant_accel(40.0, 20.0, 0.5, qp.times_s, 0.0, 30.0)
-    expected = s_r[1:] - chance_margin(S.anticipative, S)[1:] - S.anticipative.distance_min_m
-    np.testing.assert_allclose(ws.u[qp.rSAFE], expected)
+    t = np.arange(1.0, 17.0)
+    alpha = np.where(t <= 10.0, 0.99 - 0.049 * t, 0.5)
+    s_alpha = 40.0 + 20.0 * t + t**2 / 4 - t**2 / 4 * norm.ppf(alpha)
+    tau = np.minimum(t, 20.0 / 7.0)
+    assert np.all(s_alpha > 40.0 + 20.0 * tau - 3.5 * tau**2)  # floor inactive, as claimed
+    np.testing.assert_allclose(ws.u[ws.qp.rSAFE], s_alpha - 2.0, atol=1e-9)
 
 
 @pytest.mark.parametrize("case", [
@@ -217,15 +223,28 @@ def test_connected_mode_uses_leader_plan_and_survives_loss():
 def test_stale_plan_is_shifted_and_too_old_plan_falls_back():
     ctrl = make_mpc(S, "ego")
     ego = VehicleState(0.0, 20.0, 0.0)
-    t = np.arange(18.0)
-    plan = Plan("pv", 0.0, 1.0, 30.0 + LEN + 20.0 * t, np.full(18, 20.0))
+    # An accelerating PV plan made at t = 0 (front bumper p(k) = 35 + 20 k + k^2/2 at k s), read
+    # at t = 0.5: the controller must shift it by its 0.5 s age. Stage j then sits at plan time
+    # j + 0.5, linearly interpolated on the 1 s grid: (p(j) + p(j+1)) / 2, re-anchored so stage 0
+    # is the measured rear (40 m): s_r[j] = 40 + 20 j + (j^2 + j) / 2. Without the shift it
+    # would be 40 + 20 j + j^2 / 2 (8 m less at j = 16).
+    k = np.arange(18.0)
+    plan = Plan("pv", 0.0, 1.0, 30.0 + LEN + 20.0 * k + k**2 / 2, 20.0 + k)
     ok = ctrl.step(0.5, ego, LeaderInfo("pv", 40.0, 20.0, 0.0, LEN, True, plan), 25.0)
     assert ok.mode == "connected"
     ws = ctrl._ws["connected"]
-    qp = ws.qp
-    # Re-anchored on the measured rear (40 m) and moving at the plan's 20 m/s.
-    expected = 40.0 + 20.0 * qp.times_s[1:] - chance_margin(S.connected, S)[1:] - 2.0
-    np.testing.assert_allclose(ws.u[qp.rSAFE], np.maximum(expected, ws.u[qp.rSAFE]), atol=1e-9)
+    j = np.arange(1.0, 18.0)
+    s_r = 40.0 + 20.0 * j + (j**2 + j) / 2
+    # Stage 17 (plan time 17.5 s) lies past the plan's last point (17 s): extrapolated at the
+    # last planned speed (37 m/s): p(17) + 0.5 * 37 - (p(0) + p(1)) / 2 + 40.
+    s_r[-1] = (35.0 + 340.0 + 144.5) + 18.5 - (35.0 + 55.5) / 2 + 40.0
+    alpha = np.where(j <= 10.0, 0.99 - 0.049 * j, 0.5)
+    margin = 0.1 * j**2 / 2 * norm.ppf(alpha)  # sigma_A = 0.1 in connected mode
+    # Braking floor from the measured PV state (20 m/s at 7 m/s^2), never above s_r.
+    tau = np.minimum(j, 20.0 / 7.0)
+    floor = np.minimum(40.0 + 20.0 * tau - 3.5 * tau**2, s_r)
+    expected = np.maximum(s_r - margin, floor) - 2.0
+    np.testing.assert_allclose(ws.u[ws.qp.rSAFE], expected, atol=1e-9)
     old = ctrl.step(2.0, ego, LeaderInfo("pv", 40.0, 20.0, 0.0, LEN, True, plan), 25.0)
     assert old.mode == "anticipative"
 
@@ -254,14 +273,14 @@ def test_over_speed_does_not_trigger_emergency_braking():
 # -- robustness ----------------------------------------------------------------------------------
 
 def _force_failures(monkeypatch, every=1):
-    orig = mpc._ModeWorkspace.solve
+    orig = ModeWorkspace.solve
     calls = {"n": 0}
 
     def failing(self, v0, t, d, force_fail=False):
         calls["n"] += 1
         return orig(self, v0, t, d, force_fail=(calls["n"] % every == 0))
 
-    monkeypatch.setattr(mpc._ModeWorkspace, "solve", failing)
+    monkeypatch.setattr(ModeWorkspace, "solve", failing)
 
 
 def test_failure_falls_back_to_previous_plan_then_emergency_braking(monkeypatch):
@@ -299,8 +318,14 @@ def test_frequent_failures_during_hard_braking_cause_no_collision(monkeypatch):
 
 def test_diagnostics_recorded():
     out = make_mpc(S, "ego").step(0.0, VehicleState(0.0, 20.0, 0.0), leader_at(30.0, 20.0), 25.0)
-    assert out.qp_solve_us > 0 and out.qp_iterations > 0 and out.slack_active in (True, False)
+    assert out.qp_solve_us > 0 and out.qp_iterations > 0
+    assert out.slack_active is False  # steady following: every constraint can be met
     assert out.plan.position_m.shape == (S.anticipative.horizon_stages + 1,)
+    # 10 m behind a stopped PV at 10 m/s: stopping needs 10^2 / 14 = 7.1 m at u_min = -7, so
+    # the gap bound (d_m = 2 m plus the chance margin) cannot be met without a slack.
+    out = make_mpc(S, "ego").step(0.0, VehicleState(0.0, 10.0, 0.0),
+                                  leader_at(10.0, 0.0, ego_pos=0.0), 30.0)
+    assert out.qp_status == QPStatus.SOLVED and out.slack_active is True
 
 
 def test_a_hair_above_v_max_solves_quickly():
