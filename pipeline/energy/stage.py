@@ -62,7 +62,7 @@ import pyarrow.parquet as pq
 
 from pipeline import store
 from pipeline.energy.cycle import CycleRules, build_cycle
-from pipeline.errors import CorruptPartitionError, StaleError
+from pipeline.errors import CorruptPartitionError, InputError, StaleError
 from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, file_sha256
 from pipeline.schema import ENERGY
 
@@ -494,6 +494,8 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
+    if workers is not None and workers < 1:  # LocalCluster(n_workers<1) waits forever
+        raise InputError(f"workers={workers}: expected a whole number >= 1")
     if scheduler is None:
         cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                processes=True, dashboard_address=None)
