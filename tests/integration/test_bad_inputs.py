@@ -409,6 +409,19 @@ def test_data_failure_rows_are_kept_and_give_rows_failed(run_dir, capsys):
     assert snapshot(run_dir / "energy") == before  # deterministic: not recomputed
 
 
+def test_a_scenario_with_collisions_gives_rows_failed(run_dir, capsys):
+    row_path = run_dir / "scenarios" / f"{SID}.parquet"
+    fp = store.read_fingerprint(row_path)
+    row = store.read_table(row_path)
+    i = row.schema.get_field_index("collisions")
+    store.write_table_atomic(row.set_column(i, "collisions", pa.array([2], pa.int64()))
+                             .replace_schema_metadata(None), row_path, fp)
+    code, err = run_cli(["run", "traffic", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.ROWS_FAILED, err
+    assert "2 collision(s)" in one_line(err)
+
+
 # ---- output folder: ours only where we wrote it ----------------------------------------------
 
 def test_cleanup_removes_only_our_temporaries(run_dir, capsys):
@@ -451,6 +464,31 @@ def test_second_run_on_a_locked_folder_exits_at_once(run_dir, capsys):
     fd = os.open(run_dir / ".lock", os.O_RDWR)  # released when the holder died
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     os.close(fd)
+
+
+def test_two_real_runs_on_one_folder(run_dir, capsys):
+    """A second pipeline run while a first one works on the folder: exits at once naming the
+    first one's pid; the first one finishes normally."""
+    args = [sys.executable, "-m", "pipeline.cli", "run", "traffic", "-w", SMOKE, *BASE,
+            "--set", "study.flows_vph=[1500,1200]", "--workers", "1", "-q", "--out",
+            str(run_dir)]
+    first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 60
+        lock = run_dir / ".lock"
+        while time.time() < deadline and lock.read_text().strip() != str(first.pid):
+            time.sleep(0.02)
+        code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                            capsys)
+        assert code == ExitCode.LOCKED, err
+        assert f"(pid {first.pid})" in one_line(err)
+        _, first_err = first.communicate(timeout=300)
+        assert first.returncode == ExitCode.OK, first_err
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    assert "f1200_p000_s1_human" in store.list_partitions(run_dir, "trajectories")
 
 
 def test_orphan_energy_partition_is_refused(run_dir, capsys):
