@@ -123,6 +123,14 @@ class EnergyConfig:
     min_duration_s: float = _f(20.0, lo=1.0, hi=3600.0,
                                doc="shorter traces get status 'failed: too short'")
     vehicles_per_task: int = _f(400, lo=1, hi=100_000, doc="vehicles per dask task")
+    # 'ok' means the powertrain followed the trace: a row whose largest speed shortfall or
+    # overshoot (after the warm-up ramp) exceeds this is 'failed: trace not followed'. 0.25 m/s
+    # is issue 9's default: the EPA cycles are followed within 0.011 m/s where the vehicles can
+    # (vehicle_models/*/reference_results.csv), while the US EPA's dynamometer drive-trace
+    # tolerance is +-2 mph (0.9 m/s) within +-1 s (40 CFR 86.115-78(b)): 0.25 m/s at every
+    # 0.1 s sample is a strict but reachable rule.
+    max_trace_error_mps: float = _f(0.25, lo=0.01, hi=5.0,
+                                    doc="larger model trace errors fail the row")
 
 
 @dataclass(frozen=True)

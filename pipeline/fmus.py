@@ -6,13 +6,32 @@ cannot disagree with the binary), ``binaries/x86_64-linux/<id>.so`` and ``source
 ``buildDescription.xml`` so any importer can rebuild it. A hash of every input (sources,
 parameters, FMI headers, this builder) is stored in the FMU under ``extra/``; :func:`ensure_built`
 rebuilds only when it changed.
+
+The reference check
+-------------------
+An intact build hash says the FMU was built from today's sources, not that its binary still
+works: a damaged or swapped ``.so`` inside the zip keeps the hash. :func:`check_fmu` therefore
+loads the FMU (unzip, ``dlopen``, instantiate) and runs the EPA reference cycles (UDDS, HWFET,
+US06 from ``tests/data/``, resampled at 0.1 s) through it, comparing every figure with
+``vehicle_models/<name>/reference_results.csv`` (relative 1e-6, absolute 1e-9: the same binary
+on the same input is bit-for-bit repeatable, and the CSV stores 10 significant digits). It
+raises :class:`pipeline.errors.FmuCheckError` on a load failure or a mismatch.
+``pipeline fmus build`` runs it on every FMU and rebuilds an FMU that fails it; if the rebuilt
+FMU still fails, the reference results belong to another model version (regenerate them with
+``python benchmarks/bench_fmu.py --write-reference`` when the model change is intended) and the
+command fails with ``ExitCode.FMU_CHECK``. The energy stage runs the same check once per worker
+process before it evaluates anything (``pipeline.energy.stage``); it costs about 10 ms per
+FMU (``python benchmarks/bench_fmu_check.py``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import functools
 import hashlib
 import io
+import math
 import os
 import shutil
 import subprocess
@@ -25,6 +44,8 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 import fmpy
+
+from pipeline.errors import ExitCode, FmuCheckError
 
 MODELS = ("cv", "ev", "hev")
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -324,20 +345,138 @@ def validate(path: Path) -> list[str]:
     return problems
 
 
+# ----------------------------------------------------------------------------- reference check
+
+#: The EPA cycles the reference results were made from (1 Hz ``cycSecs``/``cycMps`` files).
+REFERENCE_CYCLES_DIR = REPO_ROOT / "tests" / "data"
+REFERENCE_DT_S = 0.1
+REFERENCE_REL_TOL = 1e-6
+REFERENCE_ABS_TOL = 1e-9
+
+
+def reference_results_path(name: str) -> Path:
+    return _model_dir(name) / "reference_results.csv"
+
+
+@functools.lru_cache(maxsize=None)
+def _reference_cases(name: str) -> tuple[tuple[str, object, tuple[tuple[str, float], ...]], ...]:
+    """(cycle, speed trace, expected figures) per row of the model's reference results."""
+    import pandas as pd
+
+    from pipeline.energy.fmu_runner import load_epa_cycle
+
+    path = reference_results_path(name)
+    try:
+        ref = pd.read_csv(path)
+    except (OSError, ValueError) as exc:
+        raise FmuCheckError(f"{path}: cannot read the reference results ({exc})") from None
+    cases = []
+    for row in ref.to_dict("records"):
+        cycle = str(row.pop("cycle"))
+        speed = load_epa_cycle(REFERENCE_CYCLES_DIR / f"{cycle}.csv", REFERENCE_DT_S)
+        cases.append((cycle, speed, tuple((k, float(v)) for k, v in row.items())))
+    if not cases:
+        raise FmuCheckError(f"{path}: no reference cycle")
+    return tuple(cases)
+
+
+def reference_mismatch(name: str, runner) -> str | None:
+    """The first figure in which ``runner`` (a loaded powertrain model with ``run_cycle``)
+    differs from ``vehicle_models/<name>/reference_results.csv``, or ``None``."""
+    for cycle, speed, expected in _reference_cases(name):
+        got = runner.run_cycle(speed, REFERENCE_DT_S)
+        for key, want in expected:
+            have = got.get(key)
+            if have is None:
+                return f"{cycle}: the model returns no {key}"
+            if not math.isclose(have, want, rel_tol=REFERENCE_REL_TOL, abs_tol=REFERENCE_ABS_TOL):
+                return f"{cycle}: {key} = {have:.10g}, reference {want:.10g}"
+    return None
+
+
+def check_fmu(name: str, fmu_path: Path):
+    """Load ``fmu_path`` and run the reference cycles of powertrain ``name`` through it.
+
+    Returns the loaded :class:`pipeline.energy.fmu_runner.PowertrainFMU` (reset and ready for
+    the next cycle); raises :class:`FmuCheckError` with a one-line reason otherwise.
+    """
+    from pipeline.energy.fmu_runner import PowertrainFMU
+
+    _reference_cases(name)  # unreadable reference results are reported as such, not as the FMU's fault
+    ref = reference_results_path(name).relative_to(REPO_ROOT)
+    try:
+        runner = PowertrainFMU(fmu_path)
+    except Exception as exc:  # a damaged binary fails in unzip, dlopen or instantiate
+        raise FmuCheckError(f"{fmu_path}: the FMU does not load ({type(exc).__name__}: "
+                            f"{_one_line(exc)})") from None
+    try:
+        bad = reference_mismatch(name, runner)
+    except Exception as exc:  # an FMI call failed on the reference cycle
+        bad = f"the reference cycle failed ({type(exc).__name__}: {_one_line(exc)})"
+    if bad is not None:
+        with contextlib.suppress(Exception):  # the FMU is already known to be broken
+            runner.close()
+        raise FmuCheckError(f"{fmu_path}: does not reproduce {ref}: {bad}")
+    return runner
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:300]
+
+
+def check_or_rebuild(name: str, dest_dir: Path) -> tuple[Path, str]:
+    """Check ``<dest_dir>/<name>.fmu``; on failure rebuild it once and check again.
+
+    Returns (FMU path, ``"ok"`` or ``"rebuilt (<why>)"``); raises :class:`FmuCheckError` when
+    the rebuilt FMU fails too (the reference results do not belong to these sources)."""
+    path = Path(dest_dir) / f"{name}.fmu"
+    try:
+        check_fmu(name, path).close()
+        return path, "ok"
+    except FmuCheckError as first:
+        why = str(first)
+    path = build_fmu(name, dest_dir)
+    try:
+        check_fmu(name, path).close()
+    except FmuCheckError as again:
+        raise FmuCheckError(f"{again} (also after a rebuild from vehicle_models/{name}/; if "
+                            f"the model change is intended, regenerate the reference results "
+                            f"with `python benchmarks/bench_fmu.py --write-reference`)") from None
+    return path, f"rebuilt ({why})"
+
+
 def build_command(dest_dir: Path = Path("fmus"), force: bool = False) -> int:
-    """Entry point for ``pipeline fmus build``: build (all if ``force``, else stale ones), validate,
-    print a short table. Returns 0 if all three FMUs built and validated, else 1."""
+    """Entry point for ``pipeline fmus build``: build (all if ``force``, else stale ones),
+    validate, check each FMU against its reference results (rebuilding one that fails), print a
+    short table. Returns ``ExitCode.OK`` if all three FMUs are valid and reproduce their
+    reference results, ``ExitCode.FMU_CHECK`` if one does not, ``ExitCode.INTERNAL`` if the
+    build itself failed."""
     try:
         paths = build_all(dest_dir) if force else ensure_built(dest_dir)
     except (FmuBuildError, ValueError) as exc:
         print(f"FMU build failed: {exc}", file=sys.stderr)
-        return 1
-    status = 0
-    print(f"{'model':<6} {'size_kB':>8}  {'validation':<10} fmu")
+        return ExitCode.INTERNAL
+    status = ExitCode.OK
+    print(f"{'model':<6} {'size_kB':>8}  {'validation':<10} {'reference':<10} fmu")
     for name, path in paths.items():
+        notes = []
+        try:
+            path, ref = check_or_rebuild(name, Path(dest_dir))
+            if ref != "ok":
+                notes.append(ref)
+                ref = "rebuilt"
+        except (FmuCheckError, FmuBuildError) as exc:
+            ref = "FAILED"
+            notes.append(str(exc))
+            status = ExitCode.FMU_CHECK
         problems = validate(path)
-        status |= bool(problems)
-        print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  {'ok' if not problems else 'FAILED':<10} {path}")
-        for p in problems:
+        if problems:
+            status = ExitCode.FMU_CHECK
+        print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  "
+              f"{'ok' if not problems else 'FAILED':<10} {ref:<10} {path}")
+        for p in problems + notes:
             print(f"       - {p}")
+    if status != ExitCode.OK:
+        print("error: an FMU failed its validation or reference check (details above)",
+              file=sys.stderr)
     return status

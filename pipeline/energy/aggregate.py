@@ -8,8 +8,11 @@ A fleet's energy use is **distance-weighted**: the group's total energy over its
 ``sum(fuel) / sum(distance)`` and likewise for electricity and energy, i.e. the fuel economy of
 the group as if it were one vehicle. It equals the distance-weighted mean of the per-vehicle
 figures and, unlike a plain mean of per-vehicle L/100 km, cannot be swung by a few short traces.
-Only vehicles with status ``ok`` enter the sums; the counts of failed and excluded vehicles sit
-beside the figures so a reader sees what was left out.
+Only vehicles with status ``ok`` enter the sums: a row that failed an input check, whose model
+failed, or whose powertrain did not follow the trace (``failed: trace not followed``, see
+:mod:`pipeline.energy.status`) is left out, as is an ``excluded`` one. The counts of failed and
+excluded rows sit beside the figures (``n_failed``, of which ``n_trace_not_followed``, and
+``n_excluded``) so a reader sees what was left out.
 
 Groups: ``all`` (every ok vehicle), ``human`` and ``cav`` (by the trajectory's ``driver``).
 Columns ``fuel_l_per_100km_<group>`` (SOC-corrected fuel, as in the energy table),
@@ -39,6 +42,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import store
+from pipeline.energy.status import Kind, Reason, parse_column
 
 GROUPS = ("all", "human", "cav")
 SCENARIO_KEYS = ("flow_vph", "penetration", "seed", "cav_controller")
@@ -65,7 +69,7 @@ def read_scenarios(out_dir: Path) -> dict[str, dict]:
 
 def _group_sums(energy: pd.DataFrame) -> pd.DataFrame:
     """Totals per (scenario, powertrain, group) over ok rows, as a wide frame."""
-    ok = energy[energy["status"] == "ok"]
+    ok = energy[parse_column(energy["status"])["kind"] == Kind.OK.value]
     cols = list(_SUMS.values())
     by_driver = ok.groupby(["scenario_id", "powertrain", "driver"])[cols].sum()
     by_driver["n"] = ok.groupby(["scenario_id", "powertrain", "driver"]).size()
@@ -83,12 +87,15 @@ def _group_sums(energy: pd.DataFrame) -> pd.DataFrame:
 
 
 def _counts(energy: pd.DataFrame) -> pd.DataFrame:
-    kind = energy["status"].str.split(":", n=1).str[0]
-    c = pd.crosstab([energy["scenario_id"], energy["powertrain"]], kind)
+    parsed = parse_column(energy["status"])
+    keys = [energy["scenario_id"], energy["powertrain"]]
+    c = pd.crosstab(keys, parsed["kind"])
     out = pd.DataFrame(index=c.index)
     out["n_vehicles"] = c.sum(axis=1)
-    for k in ("ok", "failed", "excluded"):
-        out[f"n_{k}"] = c[k] if k in c.columns else 0
+    for k in Kind:
+        out[f"n_{k.value}"] = c[k.value] if k.value in c.columns else 0
+    not_followed = parsed["label"] == Reason.TRACE_NOT_FOLLOWED.label
+    out["n_trace_not_followed"] = not_followed.groupby(keys).sum().reindex(out.index).fillna(0)
     return out
 
 
@@ -126,7 +133,7 @@ def fleet_table(energy: pd.DataFrame, scenarios: pd.DataFrame | None = None) -> 
     wide = _group_sums(energy).join(_counts(energy), how="right").fillna(
         {f"{q}_{g}": 0.0 for g in GROUPS for q in (*_SUMS, "n")})
     fleet = pd.DataFrame(index=wide.index)
-    for c in ("n_vehicles", "n_ok", "n_failed", "n_excluded"):
+    for c in ("n_vehicles", "n_ok", "n_failed", "n_trace_not_followed", "n_excluded"):
         fleet[c] = wide[c].astype("int64")
     for g in GROUPS:
         dist = wide[f"distance_m_{g}"]

@@ -1,20 +1,57 @@
-"""Trajectory -> drive cycle: clip to the control volume, validate, prepend a warm-up ramp.
+"""Trajectory -> drive cycle: check the trace, clip it to the control volume, prepend a ramp.
 
 A vehicle's trajectory (``schema.TRAJECTORY``, rows every ``road.step_s``) becomes the speed
-trace a powertrain model follows. Each vehicle ends with exactly one status, which the energy
-stage copies onto every powertrain row of that vehicle, so no vehicle is ever dropped silently:
+trace a powertrain model follows. Each vehicle ends with exactly one status
+(:mod:`pipeline.energy.status` lists them all), which the energy stage copies onto every
+powertrain row of that vehicle, so no vehicle is ever dropped silently.
 
-``ok``
-    A :class:`DriveCycle` was built and is evaluated.
-``failed: <reason>``
-    The trace is unusable; the reason names the defect: ``empty trace``, ``NaN in <column>``,
-    ``negative speed``, ``time not increasing``, ``time gap``, ``non-uniform time step`` (all
-    checked on the whole trace: a corrupt sample anywhere points to a traffic-stage defect, so
-    the vehicle is not trusted at all), or ``too short`` (the part inside the control volume
-    lasts less than ``energy.min_duration_s``).
-``excluded: partial traverse (<why>)``
-    The trace is valid but the vehicle did not traverse the whole control volume inside the
-    measured window, so its energy would not be comparable with the others'.
+Input checks
+------------
+Before a trace becomes a drive cycle, :func:`validate_trace` checks the *whole* trace (a
+corrupt sample anywhere points to a defect upstream, so the vehicle is not trusted at all) and
+names the first defect it finds, in this order, as ``failed: <reason>``:
+
+1. **finite values** in time, position, speed (and acceleration when given): ``NaN in <col>``.
+2. **time** strictly increasing on the declared step ``road.step_s`` with no gaps: ``time not
+   increasing``, ``time gap of ...``, ``non-uniform time step ...``. Times are float multiples
+   of the step, so a relative tolerance of 1e-3 step absorbs their rounding; a real gap or
+   irregular step is a sizeable fraction of a step.
+3. **speed** within ``[0, speed_max_mps]``: ``negative speed``, ``speed X m/s above B m/s``.
+   The bound is the highest desired speed the workflow can give any vehicle (humans: the limit
+   plus ``humans.desired_speed_above_mps``; CAVs: ``cav.max_speed_mps`` and, with
+   normalisation on, ``normalisation.speed_max_mps``) plus ``SPEED_MARGIN_MPS`` = 5 m/s
+   (18 km/h). SUMO caps a human at its desired speed (measured: 26.785 m/s against a
+   26.82 m/s desired maximum at 2000 veh/h) and the MPC's speed bound is soft with a 1e6
+   penalty, so a valid trace stays well below the bound, while a corrupt sample (a bit flip,
+   a unit mix-up, the 1000 m/s of the bug report) lies far above it. Default workflow: 31.8 m/s.
+4. **acceleration** bounds on the speed change ``(v[k+1] - v[k]) / dt``: between
+   ``-(vehicle.emergency_decel_mps2 + ACCEL_MARGIN_MPS2)`` and the largest acceleration of the
+   workflow's capability profile ``min(b1 + m1 v, b2 + m2 v)`` (the one SUMO and the MPC use,
+   :func:`pipeline.traffic.scenario.accel_profile`) plus the margin: ``speed change of ... m/s^2
+   outside [lo, hi]``. SUMO never brakes harder than ``emergencyDecel`` nor accelerates beyond
+   ``maxAccelProfile`` (measured at 2000 veh/h: -9.00002 and +3.5 m/s^2 against -9 and 3.99);
+   ``ACCEL_MARGIN_MPS2`` = 0.5 m/s^2 is 10^4 times the float32 rounding of the stored speeds.
+5. **acceleration consistent with the speed change**: the stored ``accel_mps2`` (SUMO's
+   ``getAcceleration``, the acceleration of the step that ended at the sample) must equal
+   ``(v[k] - v[k-1]) / dt`` within ``ACCEL_TOL_MPS2`` = 0.01 m/s^2 (measured: at most 1.9e-5,
+   the float32 rounding of speed and acceleration): ``acceleration A m/s^2 where the speed change
+   gives D m/s^2``. The first sample (insertion) has no previous speed and is not checked.
+6. **position** non-decreasing (``position decreasing by ...``) and consistent with the
+   integrated speed (``position moved X m in one step where the speeds give Y m``). The traffic
+   stage runs SUMO with ``--step-method.ballistic`` (:func:`pipeline.traffic.scenario.sumo_args`),
+   whose position update (``MSVehicle::getDeltaPos``) over a step of constant acceleration is
+   the trapezoid ``x[k+1] - x[k] = dt (v[k] + v[k+1]) / 2`` exactly; only a vehicle that stops
+   inside the step covers less, ``v[k]^2 / (2 |a|)``, which lies in ``[0, dt v[k] / 2]`` and
+   ends with ``v[k+1] = 0``. So the residual ``r = x[k+1] - x[k] - dt (v[k] + v[k+1]) / 2``
+   must satisfy ``|r| <= POSITION_TOL_M``, or ``-dt v[k] / 2 - tol <= r <= tol`` when
+   ``v[k+1] = 0``. ``POSITION_TOL_M`` = 1 mm is 10^4 times the rounding of speeds stored as
+   float32 (measured at most 9.5e-8 m over 800 SUMO traces) and still catches a speed sample off
+   by 0.02 m/s or any position jump of a millimetre. Traces integrated with another rule (e.g.
+   semi-implicit Euler, ``x[k+1] = x[k] + dt v[k+1]``) therefore fail here: the energy stage
+   expects the traffic stage's trajectories.
+
+After the checks, ``too short`` (the part inside the control volume lasts less than
+``energy.min_duration_s``) is the last reason a valid trace can fail for.
 
 The partial-vehicle rule
 ------------------------
@@ -54,6 +91,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.energy.status import OK, Reason, RowStatus
+
 # SUMO inserts a vehicle with its front bumper at about its own length past the road entry and
 # removes it once the front bumper passes the exit, so a trace that begins within this distance
 # of the entry (ends within it of the exit) counts as observed from the entry (to the exit).
@@ -63,12 +102,19 @@ ROAD_END_SLACK_M = 10.0
 # rounding error, but any real gap or irregular step is a whole fraction of a step.
 _DT_REL_TOL = 1e-3
 
-STATUS_OK = "ok"
+#: Margin above the highest desired speed of the workflow (check 3 of the module docs).
+SPEED_MARGIN_MPS = 5.0
+#: Margin outside the workflow's acceleration capability and emergency deceleration (check 4).
+ACCEL_MARGIN_MPS2 = 0.5
+#: Stored acceleration vs the speed change (check 5).
+ACCEL_TOL_MPS2 = 0.01
+#: Position step vs SUMO's ballistic integration of the stored speeds (check 6).
+POSITION_TOL_M = 1e-3
 
 
 @dataclass(frozen=True)
 class CycleRules:
-    """Everything needed to turn one scenario's trajectories into drive cycles."""
+    """Everything needed to check one scenario's trajectories and turn them into drive cycles."""
 
     cv_start_m: float
     cv_end_m: float
@@ -76,6 +122,10 @@ class CycleRules:
     dt_s: float
     ramp_accel_mps2: float
     min_duration_s: float
+    speed_max_mps: float  # check 3
+    accel_min_mps2: float  # check 4 (negative)
+    accel_max_mps2: float  # check 4
+    max_trace_error_mps: float  # a larger model trace error fails the row (stage)
     warmup_end_s: float = -math.inf  # unknown warm-up: rule 2 is off
     window_end_s: float = math.inf  # unknown window end: rule 3 is off
 
@@ -83,6 +133,8 @@ class CycleRules:
     def from_workflow(cls, wf, warmup_end_s: float | None = None,
                       duration_s: float | None = None) -> "CycleRules":
         """Rules from a :class:`pipeline.config.Workflow` and the scenario's measured window."""
+        from pipeline.traffic.scenario import accel_profile
+
         warm = -math.inf if warmup_end_s is None or not math.isfinite(warmup_end_s) \
             else float(warmup_end_s)
         end = math.inf
@@ -95,9 +147,21 @@ class CycleRules:
             dt_s=wf.road.step_s,
             ramp_accel_mps2=wf.energy.ramp_accel_mps2,
             min_duration_s=wf.energy.min_duration_s,
+            speed_max_mps=highest_desired_speed_mps(wf) + SPEED_MARGIN_MPS,
+            accel_min_mps2=-(wf.vehicle.emergency_decel_mps2 + ACCEL_MARGIN_MPS2),
+            accel_max_mps2=max(accel_profile(wf)[1]) + ACCEL_MARGIN_MPS2,
+            max_trace_error_mps=wf.energy.max_trace_error_mps,
             warmup_end_s=warm,
             window_end_s=end,
         )
+
+
+def highest_desired_speed_mps(wf) -> float:
+    """The fastest any vehicle of the workflow wants to drive (check 3 of the module docs)."""
+    speeds = [wf.road.speed_limit_mps + wf.humans.desired_speed_above_mps, wf.cav.max_speed_mps]
+    if wf.normalisation.enabled:  # the travel-time search may raise the CAVs' speed this far
+        speeds.append(wf.normalisation.speed_max_mps)
+    return max(speeds)
 
 
 @dataclass(frozen=True)
@@ -131,54 +195,101 @@ class DriveCycle:
 
 @dataclass(frozen=True)
 class CycleOutcome:
-    """The result of :func:`build_cycle`: a cycle when ``status == "ok"``, else the reason."""
+    """The result of :func:`build_cycle`: a cycle when the status is ``ok``, else the reason."""
 
-    status: str
+    status: RowStatus
     cycle: DriveCycle | None = None
 
     @property
     def ok(self) -> bool:
-        return self.status == STATUS_OK
+        return self.status.ok
 
 
-def _failed(reason: str) -> CycleOutcome:
-    return CycleOutcome(f"failed: {reason}")
+def _first(mask: np.ndarray) -> int:
+    return int(np.argmax(mask))
 
 
-def _excluded(why: str) -> CycleOutcome:
-    return CycleOutcome(f"excluded: partial traverse ({why})")
+def _check_time(t: np.ndarray, dt_s: float) -> RowStatus | None:
+    step = np.diff(t)
+    tol = _DT_REL_TOL * dt_s
+    if (step <= 0).any():
+        i = _first(step <= 0)
+        return Reason.TIME_NOT_INCREASING(t=float(t[i + 1]))
+    off = np.abs(step - dt_s) > tol
+    if off.any():
+        i = _first(off)
+        # A whole number of missing steps is a gap (dropped samples); anything else means
+        # the trace is not on the simulation's time grid.
+        k = step[i] / dt_s
+        if k > 1.5 and abs(k - round(k)) * dt_s <= tol:
+            return Reason.TIME_GAP(gap=float(step[i]), t=float(t[i]))
+        return Reason.TIME_STEP(step=float(step[i]), dt=float(dt_s), t=float(t[i]))
+    return None
+
+
+def _check_speed(t, v, rules: CycleRules) -> RowStatus | None:
+    if (v < 0).any():
+        i = _first(v < 0)
+        return Reason.NEGATIVE_SPEED(speed=float(v[i]), t=float(t[i]))
+    if (v > rules.speed_max_mps).any():
+        i = _first(v > rules.speed_max_mps)
+        return Reason.SPEED_HIGH(speed=float(v[i]), bound=float(rules.speed_max_mps),
+                                 t=float(t[i]))
+    return None
+
+
+def _check_accel(t, v, a, rules: CycleRules) -> RowStatus | None:
+    dvdt = np.diff(v) / rules.dt_s
+    out = (dvdt < rules.accel_min_mps2) | (dvdt > rules.accel_max_mps2)
+    if out.any():
+        i = _first(out)
+        return Reason.ACCEL_BOUND(dvdt=float(dvdt[i]), lo=float(rules.accel_min_mps2),
+                                  hi=float(rules.accel_max_mps2), t=float(t[i + 1]))
+    if a is not None:
+        off = np.abs(a[1:] - dvdt) > ACCEL_TOL_MPS2
+        if off.any():
+            i = _first(off)
+            return Reason.ACCEL_MISMATCH(accel=float(a[i + 1]), dvdt=float(dvdt[i]),
+                                         t=float(t[i + 1]))
+    return None
+
+
+def _check_position(t, x, v, dt_s: float) -> RowStatus | None:
+    dx = np.diff(x)
+    if (dx < 0).any():
+        i = _first(dx < 0)
+        return Reason.POSITION_DECREASING(dx=float(-dx[i]), t=float(t[i + 1]))
+    expected = 0.5 * dt_s * (v[1:] + v[:-1])
+    r = dx - expected
+    # A stop inside the step (ballistic update) covers between 0 and the trapezoid.
+    lo = np.where(v[1:] == 0.0, -0.5 * dt_s * v[:-1], 0.0) - POSITION_TOL_M
+    bad = (r > POSITION_TOL_M) | (r < lo)
+    if bad.any():
+        i = _first(bad)
+        return Reason.POSITION_JUMP(dx=float(dx[i]), expected=float(expected[i]),
+                                    t=float(t[i + 1]))
+    return None
 
 
 def validate_trace(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarray,
-                   dt_s: float) -> str | None:
-    """The reason a raw trace is unusable, or ``None`` when it is sound. Never raises."""
-    if len(time_s) == 0:
-        return "empty trace"
-    for name, arr in (("time_s", time_s), ("position_m", position_m), ("speed_mps", speed_mps)):
+                   rules: CycleRules, accel_mps2: np.ndarray | None = None) -> RowStatus | None:
+    """The first defect of a raw trace (checks 1-6 of the module docs), or ``None`` when it is
+    sound. ``accel_mps2`` (the trajectory's stored acceleration) is optional: without it
+    check 5 is skipped. Never raises on bad data."""
+    t, x, v = time_s, position_m, speed_mps
+    if len(t) == 0:
+        return Reason.EMPTY()
+    named = [("time_s", t), ("position_m", x), ("speed_mps", v)]
+    if accel_mps2 is not None:
+        named.append(("accel_mps2", accel_mps2))
+    for name, arr in named:
         bad = ~np.isfinite(arr)
         if bad.any():
-            return f"NaN in {name} ({int(bad.sum())} of {len(arr)} samples)"
-    neg = speed_mps < 0
-    if neg.any():
-        i = int(np.argmax(neg))
-        return f"negative speed ({speed_mps[i]:.3g} m/s at t={time_s[i]:.1f} s)"
-    if len(time_s) > 1:
-        step = np.diff(time_s)
-        tol = _DT_REL_TOL * dt_s
-        if (step <= 0).any():
-            i = int(np.argmax(step <= 0))
-            return f"time not increasing at t={time_s[i]:.1f} s"
-        off = np.abs(step - dt_s) > tol
-        if off.any():
-            i = int(np.argmax(off))
-            # A whole number of missing steps is a gap (dropped samples); anything else means
-            # the trace is not on the simulation's time grid.
-            k = step[i] / dt_s
-            if k > 1.5 and abs(k - round(k)) * dt_s <= tol:
-                return f"time gap of {step[i]:.3g} s at t={time_s[i]:.1f} s"
-            return (f"non-uniform time step ({step[i]:.3g} s, expected {dt_s:g} s) "
-                    f"at t={time_s[i]:.1f} s")
-    return None
+            return Reason.NOT_FINITE(column=name, count=int(bad.sum()), total=len(arr))
+    if len(t) == 1:
+        return _check_speed(t, v, rules)
+    return (_check_time(t, rules.dt_s) or _check_speed(t, v, rules)
+            or _check_accel(t, v, accel_mps2, rules) or _check_position(t, x, v, rules.dt_s))
 
 
 def warmup_ramp(first_speed_mps: float, accel_mps2: float, dt_s: float) -> np.ndarray:
@@ -188,44 +299,45 @@ def warmup_ramp(first_speed_mps: float, accel_mps2: float, dt_s: float) -> np.nd
 
 
 def build_cycle(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarray,
-                rules: CycleRules) -> CycleOutcome:
+                rules: CycleRules, accel_mps2: np.ndarray | None = None) -> CycleOutcome:
     """Turn one vehicle's trace (time-ordered) into a :class:`DriveCycle`, or say why not.
 
-    Applies the validation and the partial-vehicle rule of this module's docstring. Never
+    Applies the input checks and the partial-vehicle rule of this module's docstring. Never
     raises on bad data: every problem becomes the outcome's status.
     """
     t = np.asarray(time_s, dtype=np.float64)
     x = np.asarray(position_m, dtype=np.float64)
     v = np.asarray(speed_mps, dtype=np.float64)
-    if not (len(t) == len(x) == len(v)):
-        return _failed("columns of different length")
-    reason = validate_trace(t, x, v, rules.dt_s)
-    if reason:
-        return _failed(reason)
+    a = None if accel_mps2 is None else np.asarray(accel_mps2, dtype=np.float64)
+    if not (len(t) == len(x) == len(v)) or (a is not None and len(a) != len(t)):
+        return CycleOutcome(Reason.RAGGED())
+    defect = validate_trace(t, x, v, rules, a)
+    if defect is not None:
+        return CycleOutcome(defect)
 
     if x[0] > max(rules.cv_start_m, ROAD_END_SLACK_M):
-        return _excluded("already inside the control volume when its trace starts")
+        return CycleOutcome(Reason.STARTED_INSIDE())
     inside = (x >= rules.cv_start_m) & (x <= rules.cv_end_m)
     if not inside.any():
         # Never reached the CV start, or jumped over the whole CV between two samples (only
         # possible with a CV shorter than one step's travel): either way not a full traverse.
-        return _excluded("still on the road at the end")
+        return CycleOutcome(Reason.STILL_ON_ROAD())
     i0 = int(np.argmax(inside))
     entry_time_s = float(t[i0])
     # Half a step of tolerance: warm-up end and sample times are both on the step grid.
     if entry_time_s < rules.warmup_end_s - 0.5 * rules.dt_s:
-        return _excluded("entered the control volume before warm-up end")
+        return CycleOutcome(Reason.BEFORE_WARMUP())
     if entry_time_s >= rules.window_end_s - 0.5 * rules.dt_s:
-        return _excluded("entered the control volume after the measured window")
+        return CycleOutcome(Reason.AFTER_WINDOW())
     if x[-1] < min(rules.cv_end_m, rules.road_length_m - ROAD_END_SLACK_M):
-        return _excluded("still on the road at the end")
-    # Positions only grow (speed >= 0 was checked), so the inside samples are contiguous.
+        return CycleOutcome(Reason.STILL_ON_ROAD())
+    # Positions only grow (checked), so the inside samples are contiguous.
     i1 = len(x) - int(np.argmax(inside[::-1]))
     measured = v[i0:i1]
     duration_s = len(measured) * rules.dt_s
     if duration_s < rules.min_duration_s:
-        return _failed(f"too short ({duration_s:.1f} s < {rules.min_duration_s:g} s "
-                       f"inside the control volume)")
+        return CycleOutcome(Reason.TOO_SHORT(duration=round(duration_s, 1),
+                                             minimum=float(rules.min_duration_s)))
 
     ramp = warmup_ramp(float(measured[0]), rules.ramp_accel_mps2, rules.dt_s)
     speed = np.concatenate([ramp, measured])
@@ -236,4 +348,4 @@ def build_cycle(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarra
         warmup_s=len(ramp) * rules.dt_s,
         entry_time_s=entry_time_s,
     )
-    return CycleOutcome(STATUS_OK, cycle)
+    return CycleOutcome(OK, cycle)

@@ -23,8 +23,16 @@ How the work is cut and why
   scenario's partition is written atomically by the driver (``store.write_partition``) only
   when all its chunks are back, after checking that it holds exactly vehicles x powertrains
   rows; a re-run skips scenarios whose partition exists and is newer than the trajectories.
-* Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` returns a status,
-  and a model error on one vehicle fails only that vehicle-powertrain row.
+* Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` checks each trace
+  and returns a status, and a model error on one vehicle fails only that vehicle-powertrain
+  row. A row is ``ok`` only if the model also followed the trace (``max_trace_error_mps`` at
+  most ``energy.max_trace_error_mps``, else ``failed: trace not followed``); the statuses are
+  those of :mod:`pipeline.energy.status`, counted per powertrain and reason in the summary line.
+* Before a worker evaluates anything it runs each FMU once through its reference cycles
+  (:func:`pipeline.fmus.check_fmu`, about 10 ms per FMU); an FMU that does not load or does not
+  reproduce ``vehicle_models/<name>/reference_results.csv`` raises ``FmuCheckError``, and the
+  driver stops the run at once with that one line (``ExitCode.FMU_CHECK``): a broken binary
+  would otherwise fail every row of its powertrain.
 
 Cluster and file system
 -----------------------
@@ -61,8 +69,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline import store
+from pipeline.energy import status as st
 from pipeline.energy.cycle import CycleRules, build_cycle
-from pipeline.errors import CorruptPartitionError, StaleError
+from pipeline.errors import CorruptPartitionError, FmuCheckError, StaleError
 from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, file_sha256
 from pipeline.schema import ENERGY
 
@@ -73,7 +82,8 @@ CONNECT_TIMEOUT_S = 10  # a wrong --scheduler fails in seconds, not after dask's
 _RESULT_KEYS = ("distance_m", "duration_s", "fuel_l", "electricity_kwh", "soc_delta",
                 "fuel_soc_corrected_l", "energy_mj", "max_trace_error_mps")
 
-_TRAJECTORY_COLUMNS = ["vehicle_id", "time_s", "position_m", "speed_mps", "driver"]
+_TRAJECTORY_COLUMNS = ["vehicle_id", "time_s", "position_m", "speed_mps", "accel_mps2",
+                       "driver"]
 
 
 @dataclass(frozen=True)
@@ -103,14 +113,40 @@ def _load_factory(spec: str):
     return getattr(importlib.import_module(module), name)
 
 
-def _get_runner(spec: str, fmu_path: str):
+# Per-process record of the FMU reference checks: (fmu path, mtime_ns) -> the error, or None.
+_CHECKED: dict[tuple[str, int], FmuCheckError | None] = {}
+
+
+def _check_fmu_once(powertrain: str, fmu_path: str) -> None:
+    """Run the FMU's reference check the first time this process meets this file (version);
+    raise the (remembered) ``FmuCheckError`` if it failed. The checked instance is kept as this
+    thread's default runner, so the check costs no extra load."""
+    from pipeline.fmus import check_fmu
+
+    mtime = os.stat(fmu_path).st_mtime_ns
+    key = (fmu_path, mtime)
+    if key not in _CHECKED:
+        try:
+            inst = check_fmu(powertrain, Path(fmu_path))
+            _RUNNERS[(DEFAULT_RUNNER, fmu_path, mtime, threading.get_ident())] = inst
+            _CHECKED[key] = None
+        except FmuCheckError as exc:
+            _CHECKED[key] = FmuCheckError(f"{exc}; run `pipeline fmus build` to rebuild it")
+    if _CHECKED[key] is not None:
+        raise _CHECKED[key]
+
+
+def _get_runner(spec: str, fmu_path: str, powertrain: str):
     # mtime in the key: a rebuilt FMU must not be served by the instance of the old one. The
     # thread id: an FMU instance is not thread-safe, and a worker of an external cluster may
     # run several threads (ours run one, so this is still one instance per process).
     key = (spec, fmu_path, os.stat(fmu_path).st_mtime_ns, threading.get_ident())
     inst = _RUNNERS.get(key)
     if inst is None:
-        inst = _RUNNERS[key] = _load_factory(spec)(fmu_path)
+        _check_fmu_once(powertrain, fmu_path)
+        inst = _RUNNERS.get(key)  # the checked instance, for the default runner
+        if inst is None:
+            inst = _RUNNERS[key] = _load_factory(spec)(fmu_path)
     return inst
 
 
@@ -172,17 +208,37 @@ def _empty_result() -> dict[str, float]:
     return {k: math.nan for k in _RESULT_KEYS}
 
 
+def _judge(powertrain: str, out: dict, limit_mps: float) -> tuple[st.RowStatus, dict]:
+    """The row status and figures of one model result: ``ok`` only with finite figures and a
+    trace error within ``limit_mps``. A failed row keeps no energy figures (only, when the trace
+    was not followed, the error and the duration, which say by how much)."""
+    res = {k: float(out.get(k, math.nan)) for k in _RESULT_KEYS}
+    bad = [k for k in ("distance_m", "energy_mj", "max_trace_error_mps")
+           if not math.isfinite(res[k])]
+    if bad:
+        return st.Reason.MODEL_NON_FINITE(powertrain=powertrain, key=bad[0]), _empty_result()
+    err = res["max_trace_error_mps"]
+    if err > limit_mps:
+        kept = {**_empty_result(), "max_trace_error_mps": err, "duration_s": res["duration_s"]}
+        return st.Reason.TRACE_NOT_FOLLOWED(error=err, limit=float(limit_mps)), kept
+    return st.OK, res
+
+
 def evaluate_chunk(task: ChunkTask) -> pa.Table:
     """Run every vehicle of ``task`` through every powertrain; one row per pair (ENERGY).
 
     Runs on a dask worker. Per-vehicle problems become row statuses; only an unreadable
     partition or a missing runner module raises (and is retried by dask).
     """
+    # Every FMU passes its reference check in this process before any vehicle is evaluated.
+    for powertrain, fmu_path in task.fmu_paths:
+        _get_runner(task.runner, fmu_path, powertrain)
     table = _read_chunk(task)
     rows = _group_rows(table)
     t_all = table.column("time_s").to_numpy()
     x_all = table.column("position_m").to_numpy()
     v_all = table.column("speed_mps").to_numpy()
+    a_all = table.column("accel_mps2").to_numpy(zero_copy_only=False)
     if table.num_rows:
         drv = table.column("driver").chunk(0)
         driver_names = drv.dictionary.to_pylist() + [""]  # last entry: a missing driver
@@ -193,27 +249,26 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
         idx = rows.get(vid)
         if idx is None:
             outcome, driver = None, ""
-            status = "failed: no trajectory rows"
+            status = st.Reason.NO_ROWS()
         else:
             driver = driver_names[driver_codes[idx[0]]]
-            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules)
+            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules, a_all[idx])
             status = outcome.status
         for powertrain, fmu_path in task.fmu_paths:
             res, row_status = _empty_result(), status
             if outcome is not None and outcome.ok:
                 cyc = outcome.cycle
                 try:
-                    out = _get_runner(task.runner, fmu_path).run_cycle(
+                    out = _get_runner(task.runner, fmu_path, powertrain).run_cycle(
                         cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
-                    res = {k: float(out.get(k, math.nan)) for k in _RESULT_KEYS}
-                    bad = [k for k in ("distance_m", "energy_mj") if not math.isfinite(res[k])]
-                    if bad:
-                        row_status = f"failed: {powertrain} model returned non-finite {bad[0]}"
-                        res = _empty_result()  # a failed row carries no half-valid numbers
+                    row_status, res = _judge(powertrain, out, task.rules.max_trace_error_mps)
+                except FmuCheckError:  # the FMU file changed under the run and is broken
+                    raise
                 except Exception as exc:  # one vehicle's model failure must not stop the run
                     if not isinstance(exc, ValueError):  # a rejected input leaves it usable
                         _drop_runner(task.runner, fmu_path)
-                    row_status = f"failed: {powertrain} model error: {type(exc).__name__}: {exc}"
+                    row_status = st.Reason.MODEL_ERROR(
+                        powertrain=powertrain, error=f"{type(exc).__name__}: {exc}")
             dist_m = res["distance_m"]
             per100 = 1e5 / dist_m if dist_m > 0 else math.nan
             cols["scenario_id"].append(task.scenario_id)
@@ -224,7 +279,7 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                 cols[k].append(res[k])
             cols["fuel_l_per_100km"].append(res["fuel_soc_corrected_l"] * per100)
             cols["electricity_kwh_per_100km"].append(res["electricity_kwh"] * per100)
-            cols["status"].append(row_status)
+            cols["status"].append(row_status.format())
     return pa.table(cols, schema=ENERGY)
 
 
@@ -335,8 +390,8 @@ def is_retryable(status: str) -> bool:
     out of memory, an FMU since rebuilt), so a partition holding such rows is not done and is
     evaluated again by the next run. Failures that follow from the input data (a bad
     trajectory, too short, trace not followed) are deterministic: kept, not retried."""
-    return status.startswith("failed:") and (" model error: " in status
-                                             or " model returned non-finite " in status)
+    return st.parse_status(status).reason in (st.Reason.MODEL_ERROR,
+                                              st.Reason.MODEL_NON_FINITE)
 
 
 def _fmu_hashes(fmu_pairs) -> dict[str, str]:
@@ -479,11 +534,10 @@ def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, re
     fleet = write_fleet(out_dir, fingerprint=fleet_fp)
     store.update_manifest(out_dir, {"fleet.parquet": fleet_fp})
     if progress and not fleet.empty:
-        # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here too.
-        n = fleet[["n_vehicles", "n_ok", "n_excluded", "n_failed"]].sum()
-        print(f"energy: {n['n_vehicles']} vehicle-powertrain rows: {n['n_ok']} ok, "
-              f"{n['n_excluded']} excluded (partial traverse), {n['n_failed']} failed "
-              f"(reasons in the status column of {out_dir / 'energy'})", file=sys.stderr)
+        # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here
+        # too, failures per powertrain and reason.
+        statuses = store.read_dataset(out_dir, "energy", columns=["powertrain", "status"])
+        print(st.summary_line(statuses, out_dir / "energy"), file=sys.stderr)
     return fleet
 
 
@@ -533,6 +587,9 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
             sid = futures.pop(fut)
             try:
                 table = fut.result()
+            except FmuCheckError:  # a worker's FMU check: nothing may be evaluated with it
+                client.cancel(list(futures))
+                raise
             except CorruptPartitionError as exc:  # keep going; the file is moved aside below
                 damaged = damaged or exc
                 pending[sid] = -1

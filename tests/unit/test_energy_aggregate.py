@@ -8,12 +8,18 @@ import pandas as pd
 import pytest
 
 from pipeline.energy.aggregate import fleet_table
+from pipeline.energy.status import Reason
+
+NAN_SPEED = Reason.NOT_FINITE(column="speed_mps", count=1, total=9).format()
+PARTIAL = Reason.STILL_ON_ROAD().format()
+NOT_FOLLOWED = Reason.TRACE_NOT_FOLLOWED(error=0.6, limit=0.25).format()
 
 
-def row(sid, vid, driver, pt, dist_m, fuel_l=0.0, kwh=0.0, mj=None, status="ok"):
+def row(sid, vid, driver, pt, dist_m, fuel_l=0.0, kwh=0.0, mj=None, status="ok",
+        keep_numbers=False):
     mj = fuel_l * 32.0 + kwh * 3.6 if mj is None else mj
     nan = float("nan")
-    if status != "ok":
+    if status != "ok" and not keep_numbers:
         dist_m = fuel_l = kwh = mj = nan
     return dict(scenario_id=sid, vehicle_id=vid, driver=driver, powertrain=pt,
                 distance_m=dist_m, fuel_l=fuel_l, fuel_soc_corrected_l=fuel_l,
@@ -37,8 +43,11 @@ def energy():
         # 50 %: a human, a CAV, a failed and an excluded vehicle
         row("f1-p5-s1", "a", "human", "cv", 2000.0, fuel_l=0.14),
         row("f1-p5-s1", "b", "cav", "cv", 2000.0, fuel_l=0.10),
-        row("f1-p5-s1", "c", "cav", "cv", 0, status="failed: NaN in speed_mps (1 of 9 samples)"),
-        row("f1-p5-s1", "d", "human", "cv", 0, status="excluded: partial traverse (x)"),
+        row("f1-p5-s1", "c", "cav", "cv", 0, status=NAN_SPEED),
+        row("f1-p5-s1", "d", "human", "cv", 0, status=PARTIAL),
+        # finite figures (25 L/100 km) but the trace was not followed: must stay out of the sums
+        row("f1-p5-s1", "e", "cav", "cv", 2000.0, fuel_l=0.5, status=NOT_FOLLOWED,
+            keep_numbers=True),
         # 2000 veh/h, no 0 % at seed 1: pooled over seeds 2 and 3
         row("f2-p5-s1", "a", "cav", "cv", 1000.0, fuel_l=0.05),
         row("f2-p0-s2", "a", "human", "cv", 1000.0, fuel_l=0.10),
@@ -66,7 +75,8 @@ def test_fleet_use_is_distance_weighted():
 def test_groups_counts_savings_and_improvement():
     f = fleet_table(energy(), SCEN)
     m = get(f, "f1-p5-s1")
-    assert (m.n_vehicles, m.n_ok, m.n_failed, m.n_excluded) == (4, 2, 1, 1)
+    assert (m.n_vehicles, m.n_ok, m.n_failed, m.n_excluded) == (5, 2, 2, 1)
+    assert m.n_trace_not_followed == 1
     assert (m.n_all, m.n_human, m.n_cav) == (2, 1, 1)
     assert m.fuel_l_per_100km_human == pytest.approx(7.0)
     assert m.fuel_l_per_100km_cav == pytest.approx(5.0)
@@ -101,3 +111,10 @@ def test_rows_per_scenario_and_powertrain():
     f = fleet_table(energy(), SCEN)
     assert list(zip(f.scenario_id, f.powertrain)) == sorted(
         set(zip(energy().scenario_id, energy().powertrain)))
+
+
+def test_an_unknown_status_stops_the_aggregation():
+    e = energy()
+    e.loc[0, "status"] = "fine, probably"
+    with pytest.raises(ValueError, match="unknown energy row status 'fine, probably'"):
+        fleet_table(e, SCEN)

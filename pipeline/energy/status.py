@@ -1,0 +1,208 @@
+"""Row statuses of the energy table: every value the energy stage can write, in one enum.
+
+Each row of ``energy/`` (one vehicle x one powertrain) carries exactly one status string in
+its ``status`` column. The string is made and read only here: :meth:`RowStatus.format` writes
+it, :func:`parse_status` reads it back, so the stage, the fleet aggregation and the report agree
+on what a status means. A status is one of three kinds:
+
+``ok``
+    The trace passed every input check, the model ran, and the powertrain followed the trace
+    (``max_trace_error_mps`` at most ``energy.max_trace_error_mps``). Only these rows enter the
+    fleet figures.
+``excluded: <why>``
+    A valid trace that a documented measurement rule leaves out (the partial-traverse rule of
+    :mod:`pipeline.energy.cycle`). Not an error: the run's exit code stays 0.
+``failed: <reason>``
+    Something is wrong with the input trace, the model or its result. The row carries no energy
+    figures and makes the run's exit code ``ExitCode.ROWS_FAILED``.
+
+:class:`Reason` lists every reason with a short ``label`` (what the summary line and the report
+count) and a ``template`` (the exact text after ``failed: `` / ``excluded: ``, with the
+specifics of the row filled in, e.g. ``failed: speed 1000.0 m/s above 38.6 m/s at t=123.4 s``).
+"""
+
+from __future__ import annotations
+
+import re
+import string
+from dataclasses import dataclass
+from enum import Enum
+
+import pandas as pd
+
+
+class Kind(str, Enum):
+    OK = "ok"
+    EXCLUDED = "excluded"
+    FAILED = "failed"
+
+
+class Reason(Enum):
+    """Every status the energy stage writes: (kind, label, template)."""
+
+    OK = (Kind.OK, "ok", "")
+    # -- input checks of the trajectory (pipeline.energy.cycle.validate_trace)
+    NO_ROWS = (Kind.FAILED, "no trajectory rows", "no trajectory rows")
+    EMPTY = (Kind.FAILED, "empty trace", "empty trace")
+    RAGGED = (Kind.FAILED, "columns of different length", "columns of different length")
+    NOT_FINITE = (Kind.FAILED, "NaN or inf", "NaN in {column} ({count} of {total} samples)")
+    TIME_NOT_INCREASING = (Kind.FAILED, "time not increasing", "time not increasing at t={t} s")
+    TIME_GAP = (Kind.FAILED, "time gap", "time gap of {gap} s at t={t} s")
+    TIME_STEP = (Kind.FAILED, "non-uniform time step",
+                 "non-uniform time step ({step} s, expected {dt} s) at t={t} s")
+    NEGATIVE_SPEED = (Kind.FAILED, "negative speed", "negative speed ({speed} m/s at t={t} s)")
+    SPEED_HIGH = (Kind.FAILED, "speed above bound", "speed {speed} m/s above {bound} m/s at t={t} s")
+    POSITION_DECREASING = (Kind.FAILED, "position decreasing",
+                           "position decreasing by {dx} m at t={t} s")
+    POSITION_JUMP = (Kind.FAILED, "position inconsistent with speed",
+                     "position moved {dx} m in one step where the speeds give {expected} m "
+                     "at t={t} s")
+    ACCEL_MISMATCH = (Kind.FAILED, "acceleration inconsistent with speed",
+                      "acceleration {accel} m/s^2 where the speed change gives {dvdt} m/s^2 "
+                      "at t={t} s")
+    ACCEL_BOUND = (Kind.FAILED, "acceleration outside bounds",
+                   "speed change of {dvdt} m/s^2 outside [{lo}, {hi}] m/s^2 at t={t} s")
+    TOO_SHORT = (Kind.FAILED, "too short",
+                 "too short ({duration} s < {minimum} s inside the control volume)")
+    # -- the partial-vehicle rule (pipeline.energy.cycle, rules 1-4)
+    STARTED_INSIDE = (Kind.EXCLUDED, "partial traverse",
+                      "partial traverse (already inside the control volume when its trace "
+                      "starts)")
+    BEFORE_WARMUP = (Kind.EXCLUDED, "partial traverse",
+                     "partial traverse (entered the control volume before warm-up end)")
+    AFTER_WINDOW = (Kind.EXCLUDED, "partial traverse",
+                    "partial traverse (entered the control volume after the measured window)")
+    STILL_ON_ROAD = (Kind.EXCLUDED, "partial traverse",
+                     "partial traverse (still on the road at the end)")
+    # -- the model and its result (pipeline.energy.stage)
+    MODEL_ERROR = (Kind.FAILED, "model error", "{powertrain} model error: {error}")
+    MODEL_NON_FINITE = (Kind.FAILED, "model returned non-finite",
+                        "{powertrain} model returned non-finite {key}")
+    TRACE_NOT_FOLLOWED = (Kind.FAILED, "trace not followed",
+                          "trace not followed ({error} m/s, limit {limit} m/s)")
+
+    def __init__(self, kind: Kind, label: str, template: str):
+        self.kind = kind
+        self.label = label
+        self.template = template
+        self.fields = tuple(f for _, f, _, _ in string.Formatter().parse(template) if f)
+
+    def __call__(self, **values) -> "RowStatus":
+        """The status of this reason with its specifics, e.g. ``Reason.TIME_GAP(gap=..., t=...)``.
+        Floats are written with 4 significant digits (times with 1 decimal)."""
+        missing = set(self.fields) - set(values)
+        if missing or set(values) - set(self.fields):
+            raise TypeError(f"{self.name} takes {self.fields}, got {sorted(values)}")
+        return RowStatus(self, tuple((k, _fmt(k, values[k])) for k in self.fields))
+
+
+def _fmt(key: str, value) -> str:
+    if isinstance(value, float):
+        return f"{value:.1f}" if key == "t" else f"{value:.4g}"
+    # One line, and no text that could be taken for another status.
+    return " ".join(str(value).split())
+
+
+@dataclass(frozen=True)
+class RowStatus:
+    """One row's status: its reason and the specifics that fill the reason's template."""
+
+    reason: Reason
+    values: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def kind(self) -> Kind:
+        return self.reason.kind
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is Reason.OK
+
+    @property
+    def failed(self) -> bool:
+        return self.reason.kind is Kind.FAILED
+
+    def format(self) -> str:
+        """The text stored in the ``status`` column."""
+        if self.reason is Reason.OK:
+            return Kind.OK.value
+        return f"{self.kind.value}: " + self.reason.template.format(**dict(self.values))
+
+    def __str__(self) -> str:
+        return self.format()
+
+
+OK = RowStatus(Reason.OK)
+
+
+def _pattern(reason: Reason) -> re.Pattern:
+    parts = []
+    for literal, field, _, _ in string.Formatter().parse(reason.template):
+        parts.append(re.escape(literal))
+        if field:
+            parts.append(f"(?P<{field}>.*?)")
+    return re.compile(f"{reason.kind.value}: " + "".join(parts) + r"\Z", re.DOTALL)
+
+
+_PATTERNS = [(r, _pattern(r)) for r in Reason if r is not Reason.OK]
+
+
+def parse_status(text: str) -> RowStatus:
+    """The :class:`RowStatus` of a ``status`` string; ``ValueError`` if no reason matches it."""
+    if text == Kind.OK.value:
+        return OK
+    for reason, pat in _PATTERNS:
+        m = pat.match(text)
+        if m:
+            return RowStatus(reason, tuple((k, m.group(k)) for k in reason.fields))
+    raise ValueError(f"unknown energy row status {text!r} (not one of pipeline.energy.status."
+                     f"Reason; written by another version of the pipeline?)")
+
+
+def parse_column(status: pd.Series) -> pd.DataFrame:
+    """Kind and label of every entry of a ``status`` column (parsing each distinct text once)."""
+    uniq = pd.unique(status)
+    parsed = {s: parse_status(s) for s in uniq}
+    return pd.DataFrame({"kind": status.map({s: p.kind.value for s, p in parsed.items()}),
+                         "label": status.map({s: p.reason.label for s, p in parsed.items()})},
+                        index=status.index)
+
+
+def count_by_reason(energy: pd.DataFrame) -> pd.DataFrame:
+    """Rows per (powertrain, kind, label) of an energy table: the summary line's and the
+    report's counts. Columns ``powertrain``, ``kind``, ``label``, ``rows``; ok rows included."""
+    if energy.empty:
+        return pd.DataFrame(columns=["powertrain", "kind", "label", "rows"])
+    p = parse_column(energy["status"])
+    df = pd.DataFrame({"powertrain": energy["powertrain"].to_numpy(), "kind": p["kind"].to_numpy(),
+                       "label": p["label"].to_numpy()})
+    return (df.groupby(["powertrain", "kind", "label"]).size().rename("rows").reset_index()
+            .sort_values(["powertrain", "kind", "rows"], ascending=[True, True, False],
+                         ignore_index=True))
+
+
+def any_failed(energy: pd.DataFrame) -> bool:
+    """True when some row of an energy table is ``failed: ...`` (the CLI's ROWS_FAILED)."""
+    if energy.empty:
+        return False
+    return bool((parse_column(energy["status"])["kind"] == Kind.FAILED.value).any())
+
+
+def failed_breakdown(counts: pd.DataFrame) -> str:
+    """``cv: 2 speed above bound; hev: 40 trace not followed`` from :func:`count_by_reason`."""
+    failed = counts[counts["kind"] == Kind.FAILED.value]
+    parts = []
+    for pt, grp in failed.groupby("powertrain", sort=True):
+        parts.append(f"{pt}: " + ", ".join(f"{r.rows} {r.label}" for r in grp.itertuples()))
+    return "; ".join(parts)
+
+
+def summary_line(energy: pd.DataFrame, where) -> str:
+    """The energy stage's one-line summary: rows by kind, failures per powertrain and reason."""
+    counts = count_by_reason(energy)
+    n = {k.value: int(counts.loc[counts["kind"] == k.value, "rows"].sum()) for k in Kind}
+    line = (f"energy: {int(counts['rows'].sum())} vehicle-powertrain rows: {n['ok']} ok, "
+            f"{n['excluded']} excluded (partial traverse), {n['failed']} failed")
+    if n["failed"]:
+        line += f" ({failed_breakdown(counts)}; details in the status column of {where})"
+    return line
