@@ -403,7 +403,8 @@ def check_fmu(name: str, fmu_path: Path):
     from pipeline.energy.fmu_runner import PowertrainFMU
 
     _reference_cases(name)  # unreadable reference results are reported as such, not as the FMU's fault
-    ref = reference_results_path(name).relative_to(REPO_ROOT)
+    ref = reference_results_path(name)
+    ref = ref.relative_to(REPO_ROOT) if ref.is_relative_to(REPO_ROOT) else ref
     try:
         runner = PowertrainFMU(fmu_path)
     except Exception as exc:  # a damaged binary fails in unzip, dlopen or instantiate

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import os
 import shutil
 import tempfile
 from ctypes import POINTER, c_bool, c_double, c_int, c_size_t, c_uint32, c_uint64, c_void_p
@@ -84,11 +85,19 @@ class PowertrainFMU:
             if name not in self._vr:
                 raise ValueError(f"{self.fmu_path}: variable {name!r} missing; not one of our powertrain FMUs")
         self._tmpdir = tempfile.mkdtemp(prefix=f"fmu_{self.name}_")
-        self._unzipdir = extract(str(self.fmu_path), unzipdir=self._tmpdir)
         self._log: list[str] = []
-        self._slave = FMU3Slave(guid=md.guid, unzipDirectory=self._unzipdir,
-                                modelIdentifier=self.name, instanceName=self.name)
-        self._slave.instantiate(logMessage=self._on_log)
+        cwd = os.getcwd()
+        try:
+            self._unzipdir = extract(str(self.fmu_path), unzipdir=self._tmpdir)
+            self._slave = FMU3Slave(guid=md.guid, unzipDirectory=self._unzipdir,
+                                    modelIdentifier=self.name, instanceName=self.name)
+            self._slave.instantiate(logMessage=self._on_log)
+        except BaseException:  # a damaged FMU: leave no extracted copy behind
+            # fmpy changes into the binary's folder to load it and, when loading fails, does
+            # not change back (fmpy 0.3.x): the process would sit in a deleted folder.
+            os.chdir(cwd)
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            raise
         self._inst = c_void_p(self._slave.component)
         self._bind_raw(self._slave.dll)
 

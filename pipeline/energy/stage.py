@@ -84,6 +84,16 @@ _RESULT_KEYS = ("distance_m", "duration_s", "fuel_l", "electricity_kwh", "soc_de
 
 _TRAJECTORY_COLUMNS = ["vehicle_id", "time_s", "position_m", "speed_mps", "accel_mps2",
                        "driver"]
+# Trajectories written by another tool may lack the stored acceleration: its check is skipped.
+_OPTIONAL_COLUMNS = {"accel_mps2"}
+
+
+def _columns_to_read(path: Path) -> list[str]:
+    try:
+        names = set(pq.read_schema(path).names)
+    except Exception:  # noqa: BLE001 - a damaged file is reported by the read itself
+        return _TRAJECTORY_COLUMNS
+    return [c for c in _TRAJECTORY_COLUMNS if c in names or c not in _OPTIONAL_COLUMNS]
 
 
 @dataclass(frozen=True)
@@ -167,7 +177,7 @@ def _read_chunk(task: ChunkTask) -> pa.Table:
         filters.append(("time_s", "<=", hi_s))
     # Dictionary-decoded strings cost more than the rest of the read together.
     try:
-        table = pq.read_table(path, columns=_TRAJECTORY_COLUMNS, filters=filters,
+        table = pq.read_table(path, columns=_columns_to_read(path), filters=filters,
                               read_dictionary=["vehicle_id", "driver"],
                               page_checksum_verification=True)
     except FileNotFoundError:
@@ -238,7 +248,8 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
     t_all = table.column("time_s").to_numpy()
     x_all = table.column("position_m").to_numpy()
     v_all = table.column("speed_mps").to_numpy()
-    a_all = table.column("accel_mps2").to_numpy(zero_copy_only=False)
+    a_all = (table.column("accel_mps2").to_numpy(zero_copy_only=False)
+             if "accel_mps2" in table.column_names else None)
     if table.num_rows:
         drv = table.column("driver").chunk(0)
         driver_names = drv.dictionary.to_pylist() + [""]  # last entry: a missing driver
@@ -252,7 +263,8 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             status = st.Reason.NO_ROWS()
         else:
             driver = driver_names[driver_codes[idx[0]]]
-            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules, a_all[idx])
+            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules,
+                                  None if a_all is None else a_all[idx])
             status = outcome.status
         for powertrain, fmu_path in task.fmu_paths:
             res, row_status = _empty_result(), status

@@ -50,7 +50,9 @@ def synthetic_traces(n_vehicles: int, road_length_m: float = 3650.0, dt_s: float
         cols["time_s"].append(np.round(t_grid + tau[:m], 6))
         cols["position_m"].append(x[:m])
         cols["speed_mps"].append(v[:m].astype(np.float32))
-        cols["accel_mps2"].append(np.gradient(v[:m], dt_s).astype(np.float32))
+        # As SUMO's getAcceleration: the acceleration of the step that ended at the sample.
+        v32 = v[:m].astype(np.float32).astype(np.float64)
+        cols["accel_mps2"].append(np.r_[0.0, np.diff(v32) / dt_s].astype(np.float32))
         cols["driver"].append(np.full(m, "cav" if cav else "human", dtype=object))
     data = {k: np.concatenate(v) for k, v in cols.items()}
     n_rows = len(data["time_s"])

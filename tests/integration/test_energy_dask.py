@@ -158,7 +158,7 @@ class FlakyModel:
             raise RuntimeError("doStep failed")
         energy = float("nan") if self.name == "hev" else 1.0
         return {"distance_m": 2650.0, "energy_mj": energy, "fuel_l": 0.03,
-                "fuel_soc_corrected_l": 0.03}
+                "fuel_soc_corrected_l": 0.03, "max_trace_error_mps": 0.0}
 
 
 def test_a_model_error_fails_only_its_rows(tmp_path):

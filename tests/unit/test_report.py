@@ -61,7 +61,7 @@ def energy_rows(scenario_id, flow, pen, seed, rng) -> list[dict]:
             mj = mj_per_km * dist / 1000
             fuel = 0.0 if pt == "ev" else mj / 32.0
             kwh = mj / 3.6 if pt == "ev" else 0.0
-            status = "failed: synthetic" if (i == 3 and pt == "cv") else "ok"
+            status = "failed: cv model error: RuntimeError: synthetic" if (i == 3 and pt == "cv") else "ok"
             rows.append(dict(scenario_id=scenario_id, vehicle_id=f"v{i}", driver=driver,
                              powertrain=pt, distance_m=dist, duration_s=dist / 20.0,
                              fuel_l=fuel, electricity_kwh=kwh,
