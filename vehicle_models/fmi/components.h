@@ -223,6 +223,36 @@ static inline double machine_calibrate(Machine *m, double peak_eff) {
     return m->scale;
 }
 
+/* Scale a machine's losses from a reference machine (linear scaling of the normalised map):
+ * the loss weights are calibrated once on the reference's envelope (torque_ref_nm, power_ref_w,
+ * speed_ref_radps) to its measured peak efficiency, and the scaled machine keeps that `scale`,
+ * so its losses at the same normalised point (T/T_max, w/w_max) are the same fraction of its
+ * rated power. Under pure axial (length) scaling - torque and power times k at the same speeds -
+ * every loss grows by exactly k and the efficiency map is unchanged (Stipetic, Zarko & Popescu,
+ * IET Electr. Power Appl. 10(3) 2016; Ramakrishnan et al., IEEE Trans. Transp. Electrif. 4(1)
+ * 2018). Recalibrating the scaled machine to the reference's peak efficiency instead would let
+ * the no-load losses grow with the torque rating (it did: x3.07 for a 300 N m / 66 kW MG2).
+ * Returns the derived peak efficiency of the scaled machine. */
+static inline double machine_scale_from_reference(Machine *m, double torque_ref_nm, double power_ref_w,
+                                                  double speed_ref_radps, double peak_eff_ref) {
+    Machine ref = *m;
+    ref.torque_max_nm = torque_ref_nm;
+    ref.power_max_w = power_ref_w;
+    ref.speed_max_radps = speed_ref_radps;
+    m->scale = machine_calibrate(&ref, peak_eff_ref);
+    double min_ratio = 1e300;
+    for (int i = 1; i <= 120; i++) {
+        double w = m->speed_max_radps * i / 120.0;
+        double tl = machine_torque_limit_nm(m, w);
+        for (int j = 1; j <= 120; j++) {
+            double t = tl * j / 120.0;
+            double ratio = machine_loss_w(m, t, w) / (t * w);
+            if (ratio < min_ratio) min_ratio = ratio;
+        }
+    }
+    return 1.0 / (1.0 + min_ratio);
+}
+
 /* ---------------------------------------------------------------- battery */
 
 typedef struct {

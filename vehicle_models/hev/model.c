@@ -139,7 +139,13 @@ int model_setup(const Params *p, ModelState *s, char *msg, size_t msg_len) {
     g->c_fe = m->c_fe = p->machine_loss_iron;
     g->c_w = m->c_w = p->machine_loss_windage;
     machine_calibrate(g, p->machine_peak_efficiency);
-    machine_calibrate(m, p->machine_peak_efficiency);
+    /* MG2 is an axially scaled reference machine; MG1 is its own reference (fmi/readme.md). */
+    if (p->mg2_ref_power_w <= 0 || p->mg2_ref_torque_nm <= 0 || p->mg2_ref_speed_max_rpm <= 0) {
+        snprintf(msg, msg_len, "mg2_ref_power_w, mg2_ref_torque_nm, mg2_ref_speed_max_rpm must be > 0");
+        return 1;
+    }
+    machine_scale_from_reference(m, p->mg2_ref_torque_nm, p->mg2_ref_power_w,
+                                 p->mg2_ref_speed_max_rpm * RPM_TO_RADPS, p->machine_peak_efficiency);
     s->w_g_max = g->speed_max_radps;
 
     s->battery = battery_from_params(p);
@@ -176,6 +182,7 @@ void model_start(const Params *p, ModelState *s, Outputs *y, double v0_mps) {
     s->v_mps = v0_mps;
     s->soc = p->soc_initial;
     s->engine_on = 0;
+    s->charging = 0;
     s->on_time_s = 0.0;
     y->speed_mps = v0_mps;
     y->soc = s->soc;
@@ -185,6 +192,65 @@ static double hev_force_max(const void *ctx, double v) {
     const ModelState *s = ctx;
     /* 0.5 % below the tabulated optimum so the allocation's interpolated point can always meet it. */
     return 0.995 * cap_interp(s, s->cap_force_n, v);
+}
+
+/* Engine-on operating point while propelling or standing still: load levelling on the optimal
+ * operating line. Below the SOC target (or with a charge request) the running engine delivers at
+ * least its efficient minimum load (the surplus charges the battery); above it, it follows the
+ * demand down to the switch-off power, so a forced-on engine cannot overcharge. */
+static Split propel_point(const Params *p, const ModelState *s, double w_r, double t_r_req, double p_dem,
+                          double w_lo, double w_hi, double vm, double t_m_lim) {
+    Split x;
+    double p_floor = (s->charging || s->soc < p->soc_target) ? s->p_min_on_w : p->engine_off_power_w;
+    double p_e = clampd(p_dem, p_floor, s->p_e_max_w);
+    for (int pass = 0; pass < 2; pass++) {
+        double w_e = clampd(ool_speed(s, p_e), w_lo, w_hi);
+        double t_e = mind(p_e / w_e, engine_torque_max_nm(&s->engine, w_e));
+        x = split(p, s, w_r, t_r_req, w_e, t_e);
+        if (x.p_b < -s->battery.power_charge_max_w) p_e = maxd(0.05 * s->p_e_max_w, p_e + x.p_b + s->battery.power_charge_max_w);
+        else if (x.p_b > s->battery.power_discharge_max_w) p_e = mind(s->p_e_max_w, p_e + x.p_b - s->battery.power_discharge_max_w);
+        else break;
+    }
+    if (x.t_m > t_m_lim || x.p_b > s->battery.power_discharge_max_w) {
+        /* Demand near the limit: use the engine point of the capability table. */
+        double w_e = clampd(cap_interp(s, s->cap_we_radps, vm), w_lo, w_hi);
+        double t_e = mind(cap_interp(s, s->cap_te_nm, vm), engine_torque_max_nm(&s->engine, w_e));
+        if (t_e > 0) x = split(p, s, w_r, t_r_req, w_e, t_e);
+    }
+    return x;
+}
+
+/* Engine not fuelled: stopped, or motored at the lowest speed MG1's speed limit allows. */
+static Split engine_off_point(const Params *p, const ModelState *s, double w_r, double t_r_req, int must_spin) {
+    if (must_spin) {
+        double w_e = maxd(0.0, (w_r - s->rho * s->w_g_max) / (1.0 + s->rho));
+        double t_e = -engine_loss_torque_nm(&s->engine, w_e, 0.0); /* motored, unfuelled */
+        return split(p, s, w_r, t_r_req, w_e, t_e);
+    }
+    return split(p, s, w_r, t_r_req, 0.0, 0.0);
+}
+
+/* Series regenerative blending on MG2 for a braking ring torque demand (t_r_req < 0), given the
+ * engine point of x: as much as the speed fade, the stability limit, MG2's torque envelope and
+ * the battery charge limit allow. */
+static Split regen_point(const Params *p, const ModelState *s, double w_r, double t_r_req, double vm,
+                         double t_m_lim, Split x) {
+    const double r = p->wheel_radius_m, eta = p->driveline_efficiency, i2 = p->mg2_reduction_ratio, rho = s->rho;
+    double fade = clampd((vm - p->regen_speed_min_mps) / (p->regen_speed_full_mps - p->regen_speed_min_mps), 0.0, 1.0);
+    double f_regen_max = fade * s->road.mass_kg * p->regen_decel_max_mps2;
+    double t_r_target = maxd(t_r_req, -f_regen_max * r * eta / p->final_drive_ratio);
+    double t_m = maxd((t_r_target - x.t_e / (1.0 + rho)) / i2, -t_m_lim);
+    x = split(p, s, w_r, t_m * i2 + x.t_e / (1.0 + rho), x.w_e, x.t_e);
+    if (x.p_b < -s->battery.power_charge_max_w && x.t_m < 0) {
+        double lo = x.t_m, hi = 0.0, w_e = x.w_e, t_e = x.t_e;
+        for (int it = 0; it < 30; it++) {
+            double mid = 0.5 * (lo + hi);
+            Split y2 = split(p, s, w_r, mid * i2 + t_e / (1.0 + rho), w_e, t_e);
+            if (y2.p_b < -s->battery.power_charge_max_w) lo = mid; else hi = mid;
+        }
+        x = split(p, s, w_r, hi * i2 + t_e / (1.0 + rho), w_e, t_e);
+    }
+    return x;
 }
 
 void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, double dt, StepInfo *info) {
@@ -203,64 +269,55 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
     int must_spin = fabs(w_r / rho) > s->w_g_max;
     double t_m_lim = machine_torque_limit_nm(&s->mg2, w_m);
 
+    /* Charge request with hysteresis around the target, the same in every driving mode. */
+    if (s->soc < p->soc_target - p->soc_charge_band) s->charging = 1;
+    else if (s->soc > p->soc_target + p->soc_charge_band) s->charging = 0;
+    double p_chg = p->soc_feedback_gain_w * (p->soc_target - s->soc);
+    double p_dem = p_r + p->aux_power_w + p_chg;
     int on = 0;
-    double p_dem = p_r + p->aux_power_w + p->soc_feedback_gain_w * (p->soc_target - s->soc);
     if (F >= 0.0 && can_run) {
+        /* Propelling or standing still. */
         Split ev = split(p, s, w_r, t_r_req, 0.0, 0.0);
         int ev_ok = !must_spin && ev.t_m <= t_m_lim && ev.p_b <= s->battery.power_discharge_max_w;
         int high_speed = vm > p->ev_speed_max_mps && p_r > 0.0;
+        int forced = high_speed || s->charging || s->soc < p->soc_min || !ev_ok;
         if (s->engine_on)
-            on = p_dem > p->engine_off_power_w || s->on_time_s < p->engine_min_on_time_s || high_speed ||
-                 s->soc < p->soc_min || !ev_ok;
+            on = p_dem > p->engine_off_power_w || s->on_time_s < p->engine_min_on_time_s || forced;
         else
-            on = p_dem > p->engine_on_power_w || high_speed || s->soc < p->soc_min || !ev_ok;
+            on = p_dem > p->engine_on_power_w || forced;
     }
 
     Split x;
     if (on) {
-        /* Load levelling on the optimal operating line: below the SOC target the engine runs at
-         * least at its efficient minimum load (surplus charges the battery); above it, it follows
-         * the demand down to the switch-off power, so a forced-on engine cannot overcharge. */
-        double p_floor = s->soc < p->soc_target ? s->p_min_on_w : p->engine_off_power_w;
-        double p_e = clampd(p_dem, p_floor, s->p_e_max_w);
-        for (int pass = 0; pass < 2; pass++) {
-            double w_e = clampd(ool_speed(s, p_e), w_lo, w_hi);
-            double t_e = mind(p_e / w_e, engine_torque_max_nm(&s->engine, w_e));
-            x = split(p, s, w_r, t_r_req, w_e, t_e);
-            if (x.p_b < -s->battery.power_charge_max_w) p_e = maxd(0.05 * s->p_e_max_w, p_e + x.p_b + s->battery.power_charge_max_w);
-            else if (x.p_b > s->battery.power_discharge_max_w) p_e = mind(s->p_e_max_w, p_e + x.p_b - s->battery.power_discharge_max_w);
-            else break;
-        }
-        if (x.t_m > t_m_lim || x.p_b > s->battery.power_discharge_max_w) {
-            /* Demand near the limit: use the engine point of the capability table. */
-            double w_e = clampd(cap_interp(s, s->cap_we_radps, vm), w_lo, w_hi);
-            double t_e = mind(cap_interp(s, s->cap_te_nm, vm), engine_torque_max_nm(&s->engine, w_e));
-            if (t_e > 0) x = split(p, s, w_r, t_r_req, w_e, t_e);
-        }
-    } else if (must_spin) {
-        double w_e = maxd(0.0, (w_r - rho * s->w_g_max) / (1.0 + rho));
-        double t_e = -engine_loss_torque_nm(&s->engine, w_e, 0.0); /* motored, unfuelled */
-        x = split(p, s, w_r, t_r_req, w_e, t_e);
+        x = propel_point(p, s, w_r, t_r_req, p_dem, w_lo, w_hi, vm, t_m_lim);
     } else {
-        x = split(p, s, w_r, t_r_req, 0.0, 0.0);
+        x = engine_off_point(p, s, w_r, t_r_req, must_spin);
     }
 
     double f_dl = F;
     if (F < 0.0) {
-        /* Series regenerative blending on MG2; friction brakes supply the rest. */
-        double fade = clampd((vm - p->regen_speed_min_mps) / (p->regen_speed_full_mps - p->regen_speed_min_mps), 0.0, 1.0);
-        double f_regen_max = fade * s->road.mass_kg * p->regen_decel_max_mps2;
-        double t_r_target = maxd(t_r_req, -f_regen_max * r * eta / p->final_drive_ratio);
-        double t_m = maxd((t_r_target - x.t_e / (1.0 + rho)) / i2, -t_m_lim);
-        x = split(p, s, w_r, t_m * i2 + x.t_e / (1.0 + rho), x.w_e, x.t_e);
-        if (x.p_b < -s->battery.power_charge_max_w && x.t_m < 0) {
-            double lo = x.t_m, hi = 0.0, w_e = x.w_e, t_e = x.t_e;
-            for (int it = 0; it < 30; it++) {
-                double mid = 0.5 * (lo + hi);
-                Split y2 = split(p, s, w_r, mid * i2 + t_e / (1.0 + rho), w_e, t_e);
-                if (y2.p_b < -s->battery.power_charge_max_w) lo = mid; else hi = mid;
+        /* Braking or coasting: regeneration on MG2 first, to its torque limit, the battery charge
+         * limit, the speed fade and the stability limit; friction brakes supply the rest. */
+        x = regen_point(p, s, w_r, t_r_req, vm, t_m_lim, x);
+        /* Charging by the engine while braking uses only the battery headroom regeneration
+         * leaves: below the charge band if that headroom takes the engine's efficient minimum
+         * load, and always below soc_min. */
+        double headroom_w = s->battery.power_charge_max_w + x.p_b;
+        int want = can_run && (s->soc < p->soc_min || (s->charging && headroom_w >= s->p_min_on_w));
+        if (want) {
+            double t_r_brake = x.t_e / (1.0 + rho) + x.t_m * i2;
+            double p_e = clampd(p->aux_power_w + p_chg, s->p_min_on_w, s->p_e_max_w);
+            p_e = mind(p_e, 0.9 * headroom_w);
+            if (p_e > 0.0) {
+                double w_e = clampd(ool_speed(s, p_e), w_lo, w_hi);
+                double t_e = mind(p_e / w_e, engine_torque_max_nm(&s->engine, w_e));
+                Split xc = split(p, s, w_r, t_r_brake, w_e, t_e);
+                if (fabs(xc.t_m) <= t_m_lim && fabs(xc.t_g) <= machine_torque_limit_nm(&s->mg1, xc.w_g) &&
+                    xc.p_b >= -s->battery.power_charge_max_w) {
+                    x = xc;
+                    on = 1;
+                }
             }
-            x = split(p, s, w_r, hi * i2 + t_e / (1.0 + rho), w_e, t_e);
         }
         double t_r = x.t_e / (1.0 + rho) + x.t_m * i2;
         f_dl = t_r * p->final_drive_ratio / (eta * r);

@@ -39,6 +39,7 @@ typedef struct {
     /* dynamic */
     double v_mps, soc;
     int engine_on;
+    int charging;         /* charge request (SOC below the band, until above it) */
     double on_time_s;
 } ModelState;
 
