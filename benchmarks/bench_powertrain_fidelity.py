@@ -49,18 +49,26 @@ def _link_traffic(traffic: Path, work: Path) -> None:
             os.symlink(src.resolve(), dst)
 
 
+def fmu_paths(fmu_dir: Path) -> dict[str, Path]:
+    """The repository's FMUs (rebuilt if stale), or the given folder's as they are (so older
+    builds can be compared: ensure_built would rebuild them from today's sources)."""
+    if Path(fmu_dir).resolve() == (ROOT / "fmus").resolve():
+        return fmus.ensure_built(fmu_dir)
+    return {p: Path(fmu_dir) / f"{p}.fmu" for p in POWERTRAINS}
+
+
 def run_study_energy(traffic: Path, work: Path, fmu_dir: Path, workflow: Path, workers: int) -> pd.DataFrame:
     from pipeline.energy.stage import run_energy
 
     _link_traffic(traffic, work)
     wf = load_workflow(workflow)
-    paths = fmus.ensure_built(fmu_dir)
+    paths = fmu_paths(fmu_dir)
     run_energy(wf, work, workers=workers, progress=True, fmu_paths={p: paths[p] for p in POWERTRAINS})
     return store.read_dataset(work, "energy")
 
 
 def epa_table(fmu_dir: Path) -> pd.DataFrame:
-    paths = fmus.ensure_built(fmu_dir)
+    paths = fmu_paths(fmu_dir)
     rows = []
     for name in POWERTRAINS:
         with PowertrainFMU(paths[name]) as r:
