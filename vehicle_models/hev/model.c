@@ -300,10 +300,11 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
          * limit, the speed fade and the stability limit; friction brakes supply the rest. */
         x = regen_point(p, s, w_r, t_r_req, vm, t_m_lim, x);
         /* Charging by the engine while braking uses only the battery headroom regeneration
-         * leaves: below the charge band if that headroom takes the engine's efficient minimum
-         * load, and always below soc_min. */
+         * leaves, with a charge request (below the band, or below soc_min), and only if that
+         * headroom takes the engine's efficient minimum load (a lightly loaded engine would
+         * burn fuel for little charge). */
         double headroom_w = s->battery.power_charge_max_w + x.p_b;
-        int want = can_run && (s->soc < p->soc_min || (s->charging && headroom_w >= s->p_min_on_w));
+        int want = can_run && (s->charging || s->soc < p->soc_min) && headroom_w >= s->p_min_on_w;
         if (want) {
             double t_r_brake = x.t_e / (1.0 + rho) + x.t_m * i2;
             double p_e = clampd(p->aux_power_w + p_chg, s->p_min_on_w, s->p_e_max_w);

@@ -1,0 +1,124 @@
+"""Issue 10: capability parity with the traffic stage, a charge-sustaining HEV on traffic-like
+traces, its energy-management rules, and machine losses that scale physically.
+
+The FMUs are built once per module into a temporary folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import simulate_fmu
+
+from pipeline import fmus
+from pipeline.config import load_workflow
+from pipeline.energy.capability import capability_table
+from pipeline.energy.fmu_runner import PowertrainFMU
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+DT_S = 0.1
+
+
+@pytest.fixture(scope="module")
+def fmu_paths(tmp_path_factory) -> dict[str, Path]:
+    return fmus.build_all(tmp_path_factory.mktemp("fmus_fidelity"))
+
+
+def human_sawtooth(duration_s: float = 300.0, v_mps: float = 20.0) -> np.ndarray:
+    """The human pattern of the issue: a ramp to v, then repeated 10 s coasting at -0.25 m/s^2
+    and a 1 s burst at 2.5 m/s^2 (the speed lost is regained, so the mean speed stays v)."""
+    ramp = np.arange(0.0, v_mps, 1.5 * DT_S)
+    period = np.concatenate([np.full(100, -0.25), np.full(10, 2.5)])
+    a = np.resize(period, int(duration_s / DT_S))
+    return np.concatenate([ramp, v_mps + np.concatenate([[0.0], np.cumsum(a) * DT_S])])
+
+
+def _run(fmu: Path, v: np.ndarray, outputs: list[str], **start) -> dict[str, np.ndarray]:
+    """fmpy's own simulate_fmu stepping the FMU (independent of the project's runner)."""
+    t = np.arange(v.size) * DT_S
+    sig = np.array(list(zip(t, np.append(v[1:], v[-1]))), dtype=[("time", float), ("speed_demand_mps", float)])
+    res = simulate_fmu(str(fmu), start_time=0.0, stop_time=t[-1], step_size=DT_S, output_interval=DT_S,
+                       input=sig, start_values={"speed_demand_mps": float(v[0]), **start}, output=outputs)
+    return {k: np.asarray(res[k]) for k in outputs}
+
+
+def test_every_powertrain_covers_the_traffic_capability(fmu_paths):
+    """METHOD 2: one capability in traffic. The bound is computed here by hand from the
+    workflow's [vehicle] values (not through the module) and must sit inside all three."""
+    wf = load_workflow(ROOT / "workflows" / "default.toml")
+    veh = wf.vehicle
+    v = np.arange(0.0, 35.0 + 1e-9, 0.25)
+    df = capability_table(v, fmu_dir=fmu_paths["cv"].parent, wf=wf)
+    by_hand = np.minimum(veh.accel_b1 + veh.accel_m1 * v, veh.accel_b2 + veh.accel_m2 * v)
+    assert np.allclose(df["mpc_bound_mps2"], by_hand)
+    assert (df["traffic_max_mps2"] >= by_hand - 1e-12).all()
+    for name in ("cv", "ev", "hev"):
+        short = df.loc[df[f"{name}_max_accel_mps2"] < df["traffic_max_mps2"], "speed_mps"].tolist()
+        assert short == [], f"{name} falls short of the traffic capability at {short} m/s"
+
+
+def test_capability_bounds_are_read_from_the_workflow(fmu_paths):
+    """No copy of the MPC bounds: a workflow override moves the table's bound."""
+    wf = load_workflow(ROOT / "workflows" / "default.toml", ["vehicle.accel_b1=1.5"])
+    df = capability_table(np.array([0.0, 1.0]), fmu_dir=fmu_paths["cv"].parent, wf=wf)
+    assert df["mpc_bound_mps2"].tolist() == pytest.approx([1.5, 1.5 + wf.vehicle.accel_m1])
+
+
+def test_hev_sustains_charge_and_follows_a_human_sawtooth(fmu_paths):
+    """The issue's failing case: coasting phases with the engine off drained the battery
+    (-0.03 SOC per ~130 s window) and the bursts were missed by up to 2 m/s."""
+    v = human_sawtooth()
+    with PowertrainFMU(fmu_paths["hev"]) as r:
+        warm = np.argmax(v >= 20.0) * DT_S
+        out = r.run_cycle(v, DT_S, warmup_s=warm)
+    assert abs(out["soc_delta"]) <= 0.01, out["soc_delta"]
+    assert out["max_trace_error_mps"] <= 0.2, out["max_trace_error_mps"]
+    # SOC correction: a charge-balanced run needs almost none.
+    assert out["fuel_soc_corrected_l"] == pytest.approx(out["fuel_l"], rel=0.03)
+
+
+def test_hev_engine_charges_while_coasting_below_the_band(fmu_paths):
+    """Below soc_target - soc_charge_band the engine runs to charge even while the car coasts
+    (wheel force < 0); at the target it stays off while coasting."""
+    coast = 20.0 - 0.25 * np.arange(0.0, 20.0, DT_S)
+    low = _run(fmu_paths["hev"], coast, ["engine_on", "soc", "wheel_power_w"], soc_initial=0.55)
+    assert (low["wheel_power_w"][5:] < 0).all()
+    assert low["engine_on"][5:].mean() > 0.9
+    assert low["soc"][-1] > 0.55 + 0.005
+    at_target = _run(fmu_paths["hev"], coast, ["engine_on", "soc"], soc_initial=0.6)
+    assert at_target["engine_on"][5:].max() == 0.0
+
+
+def test_hev_braking_regenerates_first_and_charges_with_the_headroom_left(fmu_paths):
+    """readme rules for braking: regeneration first (engine off while it fills the battery's
+    charge limit); the engine charges only with the headroom regeneration leaves, and only
+    with a charge request (or below soc_min)."""
+    hard = np.maximum(0.0, 20.0 - 2.0 * np.arange(0.0, 8.0, DT_S))  # ~80 kW of braking power
+    for soc in (0.6, 0.35):
+        r = _run(fmu_paths["hev"], hard, ["engine_on", "battery_power_w"], soc_initial=soc)
+        assert r["engine_on"][3:-30].max() == 0.0, soc
+        # The battery takes regeneration at its charge limit (25 kW) while the speed is high.
+        assert r["battery_power_w"][5:40].max() == pytest.approx(-25000.0, rel=1e-6)
+    gentle = 15.0 - 0.5 * np.arange(0.0, 10.0, DT_S)  # ~10 kW of braking power
+    at_target = _run(fmu_paths["hev"], gentle, ["engine_on"], soc_initial=0.6)
+    assert at_target["engine_on"][3:].max() == 0.0
+    below_min = _run(fmu_paths["hev"], gentle, ["engine_on", "battery_power_w"], soc_initial=0.35)
+    assert below_min["engine_on"][3:].mean() > 0.9
+    assert (below_min["battery_power_w"][3:] >= -25000.0 * (1 + 1e-9)).all()
+
+
+def test_raising_the_torque_rating_does_not_raise_no_load_losses(fmu_paths):
+    """Machine losses scale with the rated power at the same normalised point (fmi/readme.md):
+    with MG2's torque rating raised by 40 % at the same power and speed the spin losses of an
+    engine-off coast (MG2 at zero torque, MG1 free-wheeling) must stay the same. Recalibrating
+    each machine to the peak efficiency (the old law) made them grow with the rating."""
+    coast = 18.0 - 0.2 * np.arange(0.0, 30.0, DT_S)  # about the road-load deceleration, below ev_speed_max
+    outs = ["motor_loss_energy_j", "engine_on"]
+    base = _run(fmu_paths["hev"], coast, outs, soc_initial=0.62)
+    big = _run(fmu_paths["hev"], coast, outs, soc_initial=0.62, mg2_torque_max_nm=450.0)
+    assert base["engine_on"].max() == 0.0 and big["engine_on"].max() == 0.0
+    assert base["motor_loss_energy_j"][-1] > 0.0
+    assert big["motor_loss_energy_j"][-1] == pytest.approx(base["motor_loss_energy_j"][-1], rel=0.05)
