@@ -111,6 +111,9 @@ def peer_vehicle(name: str):
         res["state"]["soc"] = _p(prm, "soc_initial")
         res["min_soc"], res["max_soc"] = _p(prm, "soc_min"), 0.8
         pt["transmission"]["eff_interp"] = _p(prm, "driveline_efficiency")
+        # FASTSim re-runs an HEV cycle from a new initial SOC until it is charge balanced; its
+        # default of 5 iterations does not converge on many short traffic traces.
+        pt["sim_params"]["soc_balance_iter_err"] = 25
     else:
         em = pt["em"]
         em["pwr_out_max_watts"] = _p(prm, "motor_power_max_w")
@@ -150,14 +153,16 @@ def run_peer(name: str, speed_mps: np.ndarray) -> dict:
         value = pt["res"]["state"]["energy_out_electrical_joules"] / 3.6e6
     else:
         value = pt["fc"]["state"]["energy_fuel_joules"] / fuel_j_per_l(name)
-    return {"distance_m": dist_m, "value": value, "per_100km": value / dist_m * 1e5}
+    losses = {f"peer_{c}_loss_mj": pt[c]["state"]["energy_loss_joules"] / 1e6 for c in ("fc", "em") if c in pt}
+    return {"distance_m": dist_m, "value": value, "per_100km": value / dist_m * 1e5, **losses}
 
 
 def run_ours(runner: PowertrainFMU, name: str, speed_mps: np.ndarray) -> dict:
     o = runner.run_cycle(speed_mps, DT_S)
     value = o["electricity_kwh"] if name == "ev" else o["fuel_soc_corrected_l"]
     return {"distance_m": o["distance_m"], "value": value, "per_100km": value / o["distance_m"] * 1e5,
-            "max_trace_error_mps": o["max_trace_error_mps"]}
+            "max_trace_error_mps": o["max_trace_error_mps"], "ours_engine_loss_mj": o["engine_loss_mj"],
+            "ours_motor_loss_mj": o["motor_loss_mj"]}
 
 
 def traffic_traces(traffic: Path, n: int, seed: int = 1) -> list[tuple[str, str, str, np.ndarray]]:
@@ -226,12 +231,16 @@ def main(argv: list[str] | None = None) -> int:
                 row = {"powertrain": name, "scenario_id": sid, "vehicle_id": vid, "driver": drv,
                        "ours_per_100km": ours["per_100km"], "dist_ours_m": ours["distance_m"],
                        "ours_trace_error_mps": ours["max_trace_error_mps"],
+                       "ours_engine_loss_mj": ours["ours_engine_loss_mj"], "ours_motor_loss_mj": ours["ours_motor_loss_mj"],
                        "min_accel_mps2": float(np.min(np.diff(v)) / DT_S)}
                 try:
                     peer = run_peer(name, v)
-                    row.update(peer_per_100km=peer["per_100km"], peer_status="ok")
+                    row.update(peer_per_100km=peer["per_100km"], peer_status="ok",
+                               **{k: v for k, v in peer.items() if k.endswith("_loss_mj")})
                 except Exception as exc:  # FASTSim raises RuntimeError on a missed trace etc.
-                    row.update(peer_per_100km=np.nan, peer_status=f"failed: {str(exc).splitlines()[0][:90]}")
+                    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+                    why = next((ln for ln in lines if "exceeds" in ln or "surpassed" in ln), lines[0] if lines else "")
+                    row.update(peer_per_100km=np.nan, peer_status=f"failed: {why[:100]}")
                 rows.append(row)
     df = pd.DataFrame(rows)
     df["ratio"] = df["ours_per_100km"] / df["peer_per_100km"]
@@ -240,6 +249,10 @@ def main(argv: list[str] | None = None) -> int:
     print("EPA cycles, FMU / FASTSim:")
     print(epa.pivot(index="vehicle_id", columns="powertrain", values=["ours_per_100km", "peer_per_100km", "ratio"])
           .round(3).to_string())
+    loss_cols = [c for c in ("ours_engine_loss_mj", "peer_fc_loss_mj", "ours_motor_loss_mj", "peer_em_loss_mj")
+                 if c in epa.columns]
+    print("\nEPA cycles, losses (MJ): engine (FASTSim fc), machines (FASTSim em; ours: all machines incl. inverters)")
+    print(epa[["powertrain", "vehicle_id", *loss_cols]].round(3).to_string(index=False))
     traf = df[df["scenario_id"] != "epa"]
     if not traf.empty:
         print(f"\nTraffic trajectories ({traf['vehicle_id'].nunique()} per powertrain, {args.traffic}):")

@@ -38,7 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     b = fsub.add_parser("build", help="compile vehicle_models/* into fmus/*.fmu and validate")
     b.add_argument("--dest", default="fmus", help="output folder (default: fmus)")
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
-    c = fsub.add_parser("capability", help="CV acceleration capability map vs the MPC bounds")
+    c = fsub.add_parser("capability", help="CV, EV, HEV acceleration capability vs the traffic's (MPC bounds, humans' max)")
     c.add_argument("--dest", default="fmus/capability", help="output folder")
 
     pl = sub.add_parser("plot", help="time-space density and speed plots of one scenario")
