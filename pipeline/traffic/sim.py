@@ -6,6 +6,14 @@ acceleration exactly instead of silently clamping it to its own safe speed. Any 
 realised acceleration still differs from the command is counted as a SUMO intervention, and
 collisions are detected by SUMO (``--collision.action warn``) and by our own gap check.
 
+The hot loop works on arrays, never on per-vehicle Python objects: per step one lane read of the
+vehicle ids, three bulk getter sweeps (position, speed, acceleration; plain libsumo getters
+through ``map``, which measured faster than subscriptions, FIELD-NOTES), integer vehicle indices
+(``Vehicles``) for everything else, one call to the MPC fleet for all MPC CAVs
+(``pipeline.control.mpc.fleet``) and one ``setAcceleration`` per CAV. Leaders come from
+``_leaders`` (on one lane: the next vehicle downstream); a lane-changing network replaces that
+function and may change a CAV's leader at any step: the fleet call takes the leader per step.
+
 Only this module talks to libsumo, and libsumo holds one simulation per process: the stage runs
 scenarios in separate processes.
 """
@@ -14,7 +22,7 @@ from __future__ import annotations
 
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -22,13 +30,16 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.config import Workflow
-from pipeline.control.base import ControlOutput, Controller, LeaderInfo, VehicleState
-from pipeline.schema import TRAJECTORY
 from pipeline.traffic import scenario as scn
+from pipeline.traffic.recorder import Recorder
 
 # How far from the command SUMO's realised acceleration may be before we call it an
 # intervention (float32 round-trip and SUMO's own rounding are far below this).
 INTERVENTION_TOL_MPS2 = 1e-3
+
+# V2V channel of METHOD 3.3: each broadcast is sent twice, each copy arrives with p = 0.86.
+V2V_ARRIVAL_P = 0.86
+V2V_COPIES = 2
 
 
 @dataclass
@@ -46,63 +57,51 @@ class RunResult:
     sumo_interventions: int
     wall_time_s: float
     steps: int
-    controller_time_s: float = 0.0
+    controller_time_s: float = 0.0  # inside the MPC fleet call
+    cav_loop_time_s: float = 0.0  # everything the loop spends on MPC CAVs (fleet + glue + setters)
+    cav_steps: int = 0  # MPC CAV vehicle-steps
+    fallback_steps: int = 0  # MPC CAV steps on any fallback (QPStatus.is_fallback)
+    mpc_backend: str = ""  # which fleet backend ran, and why (empty without MPC CAVs)
+    cav_step_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per step: CAV time / CAVs
 
 
-class _Columns:
-    """Append-only column buffers; one numpy block per step keeps the loop allocation-light."""
+def _leaders(n: int) -> np.ndarray:
+    """Index (into this step's arrays) of each vehicle's leader, -1 for none.
 
-    def __init__(self) -> None:
-        self.blocks: dict[str, list] = {n: [] for n in TRAJECTORY.names if n != "scenario_id"}
-
-    def add(self, **cols) -> None:
-        for k, v in cols.items():
-            self.blocks[k].append(v)
-
-    def table(self, scenario_id: str) -> pa.Table:
-        arrays = {}
-        for name in TRAJECTORY.names:
-            if name == "scenario_id":
-                continue
-            blocks = self.blocks[name]
-            typ = TRAJECTORY.field(name).type
-            if blocks and isinstance(blocks[0], np.ndarray):
-                arrays[name] = pa.array(np.concatenate(blocks), type=typ)
-            else:
-                arrays[name] = pa.array([x for b in blocks for x in b], type=typ)
-        n = len(arrays["time_s"])
-        arrays = {"scenario_id": pa.array([scenario_id] * n, pa.string()), **arrays}
-        return pa.Table.from_pydict(arrays, schema=TRAJECTORY)
+    One lane, ids upstream -> downstream: the leader is the next vehicle.
+    """
+    lead = np.arange(1, n + 1, dtype=np.int64)
+    lead[-1] = -1
+    return lead
 
 
-def _make_controllers(wf: Workflow, sc: scn.Scenario, rng: np.random.Generator):
-    """Factory of per-vehicle MPC controllers plus the V2V channel, or (None, None)."""
+def _make_fleet(wf: Workflow, sc: scn.Scenario):
+    """The MPC fleet controller and a note naming its backend, or (None, "")."""
     if sc.cav_controller != "mpc" or sc.penetration == 0.0:
-        return None, None
+        return None, ""
     from pipeline.config import mpc_settings
-    from pipeline.control.comm import PlanChannel
-    from pipeline.control.mpc import make_mpc
+    from pipeline.control.mpc.fleet import make_fleet
 
     settings = mpc_settings(wf)
-    channel = PlanChannel(rng, step_s=wf.road.step_s)
-    return (lambda vid: make_mpc(settings, vid)), channel
+    return make_fleet(settings, settings.backend)
 
 
 def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
-                 controller_factory: Callable[[str], Controller] | None = None,
-                 progress: Callable[[float], None] | None = None) -> RunResult:
+                 progress: Callable[[float], None] | None = None,
+                 fleet=None) -> RunResult:
     """Run one scenario in SUMO (via libsumo) and return its trajectories and raw facts.
 
     The run lasts until ``duration_s`` after the warm-up end (the first arrival at the exit).
+    ``fleet`` replaces the workflow's MPC fleet controller (benchmarks, equivalence tests).
     """
     import libsumo as traci  # imported here: one simulation per process, never at import time
 
     t_wall = time.perf_counter()
     rng = np.random.default_rng([sc.seed, int(round(sc.flow_vph)), round(sc.penetration * 1000), 7])
     demand = scn.make_demand(wf, sc)
-    factory, channel = _make_controllers(wf, sc, rng)
-    if controller_factory is not None:
-        factory = controller_factory
+    note = "given" if fleet is not None else ""
+    if fleet is None:
+        fleet, note = _make_fleet(wf, sc)
     tmp = tempfile.TemporaryDirectory(prefix="pipeline-sumo-") if work_dir is None else None
     wdir = Path(tmp.name if tmp else work_dir)
     wdir.mkdir(parents=True, exist_ok=True)
@@ -112,25 +111,39 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
 
     dt = wf.road.step_s
     length_veh = wf.vehicle.length_m
-    is_cav = dict(zip(demand.vehicle_id, demand.is_cav))
+    names = list(demand.vehicle_id)
+    index_of = {v: i for i, v in enumerate(names)}
+    is_cav = np.asarray(demand.is_cav, dtype=bool)
+    n_all = len(names)
+    # Per vehicle index: MPC slot (-1 = none), last command (NaN = none yet).
+    slot_of = np.full(n_all, -1, np.int64)
+    commanded = np.full(n_all, np.nan)
+    free_slots: list[int] = []
+    next_slot = 0
     desired_cav = sc.cav_max_speed_mps
-    controllers: dict[str, Controller] = {}
-    commanded: dict[str, float] = {}
     depart: dict[str, float] = {}
     arrive: dict[str, float] = {}
-    cols = _Columns()
+    rec = Recorder(names, is_cav, sc.cav_controller)
     collisions: set[tuple[str, str, float]] = set()
     interventions = 0
-    ctrl_time = 0.0
-    driver_of = {v: ("cav" if c else "human") for v, c in is_cav.items()}
-    cav_ctrl_name = sc.cav_controller
+    ctrl_time = cav_time = 0.0
+    cav_steps = fallbacks = 0
+    cav_step_us: list[float] = []
     warmup_end = np.inf
     horizon = scn.demand_horizon_s(wf) + 3600.0  # hard stop, in case nobody ever arrives
     steps = 0
     # ACC / CACC CAVs enter under the common insertion type, then drive with their own model.
     switch_type = sc.cav_controller in ("acc", "cacc")
+    mpc = fleet is not None
+    if mpc:
+        from pipeline.control.mpc.status import QPStatus
+
+        is_fallback = np.array([s.is_fallback for s in QPStatus])
 
     traci.start(scn.sumo_args(net, routes, wf, sc))
+    veh = traci.vehicle
+    get_pos, get_spd, get_acc = veh.getLanePosition, veh.getSpeed, veh.getAcceleration
+    set_acc = veh.setAcceleration
     try:
         while True:
             traci.simulationStep()
@@ -138,12 +151,15 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
             t = round(traci.simulation.getTime(), 6)
             for vid in traci.simulation.getDepartedIDList():
                 depart[vid] = t
-                if switch_type and is_cav[vid]:
-                    traci.vehicle.setType(vid, scn.CAV_OWN_TYPE)
+                if switch_type and is_cav[index_of[vid]]:
+                    veh.setType(vid, scn.CAV_OWN_TYPE)
             for vid in traci.simulation.getArrivedIDList():
                 arrive[vid] = t
-                controllers.pop(vid, None)
-                commanded.pop(vid, None)
+                k = index_of[vid]
+                if slot_of[k] >= 0:
+                    fleet.stop(int(slot_of[k]))
+                    free_slots.append(int(slot_of[k]))
+                    slot_of[k] = -1
                 if warmup_end == np.inf:
                     warmup_end = t
             for c in traci.simulation.getCollisions():
@@ -155,73 +171,65 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
             n = len(ids)
             if n == 0:
                 continue
-            veh = traci.vehicle
-            pos = np.fromiter((veh.getLanePosition(v) for v in ids), float, n)
-            spd = np.fromiter((veh.getSpeed(v) for v in ids), float, n)
-            acc = np.fromiter((veh.getAcceleration(v) for v in ids), float, n)
+            idx = np.fromiter(map(index_of.__getitem__, ids), np.int64, n)
+            pos = np.fromiter(map(get_pos, ids), float, n)
+            spd = np.fromiter(map(get_spd, ids), float, n)
+            acc = np.fromiter(map(get_acc, ids), float, n)
+            lead = _leaders(n)
+            has_lead = lead >= 0
             gap = np.full(n, np.nan)
-            gap[:-1] = pos[1:] - length_veh - pos[:-1]
-            leaders = list(ids[1:]) + [""]
-            drivers = [driver_of[v] for v in ids]
-            ctrl_names = [cav_ctrl_name if d == "cav" else "w99" for d in drivers]
-            qp_status = [""] * n
-            qp_us = np.zeros(n, np.float32)
-            qp_it = np.zeros(n, np.int32)
-            qp_slack = np.zeros(n, bool)
-            mode = [""] * n
-            intervened = np.zeros(n, bool)
-            if np.any(gap < -1e-6):
-                for i in np.flatnonzero(gap < -1e-6):
-                    collisions.add((ids[i], ids[i + 1], t))
+            gap[has_lead] = pos[lead[has_lead]] - length_veh - pos[has_lead]
+            bad = np.flatnonzero(gap < -1e-6)
+            for i in bad:
+                collisions.add((ids[i], ids[lead[i]], t))
+            step = rec.step(t, idx, pos, spd, acc, gap, lead)
 
-            if factory is not None:
+            if mpc:
                 t_c = time.perf_counter()
-                # Downstream first, so each CAV's plan is broadcast before its follower reads
-                # the channel; the channel itself delays delivery by one step (METHOD 3.3).
-                for i in range(n - 1, -1, -1):
-                    vid = ids[i]
-                    if not is_cav[vid]:
-                        continue
-                    ctrl = controllers.get(vid)
-                    if ctrl is None:
-                        ctrl = controllers[vid] = factory(vid)
-                        veh.setSpeedMode(vid, 0)
-                    elif abs(acc[i] - commanded[vid]) > INTERVENTION_TOL_MPS2:
-                        intervened[i] = True
-                        interventions += 1
-                    leader = None
-                    if i + 1 < n:
-                        lid = ids[i + 1]
-                        lcav = is_cav[lid] and lid in controllers
-                        leader = LeaderInfo(
-                            vehicle_id=lid, rear_position_m=pos[i + 1] - length_veh,
-                            speed_mps=spd[i + 1], accel_mps2=acc[i + 1], length_m=length_veh,
-                            is_cav=lcav, plan=channel.latest(lid, t) if (lcav and channel) else None,
-                        )
-                    out: ControlOutput = ctrl.step(
-                        t, VehicleState(pos[i], spd[i], acc[i]), leader, desired_cav)
-                    if channel is not None and out.plan is not None:
-                        channel.broadcast(t, out.plan)
-                    a_cmd = float(out.accel_mps2)
+                # MPC CAVs downstream first: the order the V2V draws are made in.
+                cav = np.flatnonzero(is_cav[idx])[::-1]
+                m = len(cav)
+                if m:
+                    cidx = idx[cav]
+                    new = slot_of[cidx] < 0
+                    if new.any():
+                        for k in cidx[new]:
+                            s = free_slots.pop() if free_slots else next_slot
+                            if s == next_slot:
+                                next_slot += 1
+                            slot_of[k] = s
+                            fleet.start(s, names[k])
+                            veh.setSpeedMode(names[k], 0)
+                    # A command from the last step that SUMO did not apply exactly.
+                    prev = commanded[cidx]
+                    had = ~np.isnan(prev)
+                    intervened = had & (np.abs(acc[cav] - np.where(had, prev, 0.0)) > INTERVENTION_TOL_MPS2)
+                    interventions += int(intervened.sum())
+                    lc = lead[cav]
+                    hl = lc >= 0
+                    lc0 = np.where(hl, lc, 0)
+                    leader_rear = np.where(hl, pos[lc0] - length_veh, np.nan)
+                    leader_slot = np.where(hl, slot_of[idx[lc0]], -1)
+                    arrived = (rng.random((m, V2V_COPIES)) < V2V_ARRIVAL_P).any(axis=1)
+                    t_f = time.perf_counter()
+                    out = fleet.step(t, slot_of[cidx], pos[cav], spd[cav], acc[cav], leader_rear,
+                                     spd[lc0], acc[lc0], leader_slot,
+                                     np.full(m, desired_cav), arrived)
+                    ctrl_time += time.perf_counter() - t_f
                     # A command that would reverse the car is cut at standstill (SUMO would
                     # clamp it anyway and report an intervention that is not one).
-                    if spd[i] + a_cmd * dt < 0.0:
-                        a_cmd = -spd[i] / dt
-                    veh.setAcceleration(vid, a_cmd, dt)
-                    commanded[vid] = a_cmd
-                    qp_status[i] = out.qp_status
-                    qp_us[i] = out.qp_solve_us
-                    qp_it[i] = out.qp_iterations
-                    qp_slack[i] = out.slack_active
-                    mode[i] = out.mode
-                ctrl_time += time.perf_counter() - t_c
-
-            cols.add(vehicle_id=list(ids), time_s=np.full(n, t), position_m=pos,
-                     speed_mps=spd.astype(np.float32), accel_mps2=acc.astype(np.float32),
-                     gap_m=gap.astype(np.float32), leader_id=leaders, driver=drivers,
-                     controller=ctrl_names, qp_status=qp_status, qp_solve_us=qp_us,
-                     qp_iterations=qp_it, qp_slack_active=qp_slack, mpc_mode=mode,
-                     sumo_intervened=intervened)
+                    sc_ = spd[cav]
+                    a_cmd = np.where(sc_ + out.accel_mps2 * dt < 0.0, -sc_ / dt, out.accel_mps2)
+                    for k, a in zip(cidx.tolist(), a_cmd.tolist()):
+                        set_acc(names[k], a, dt)
+                    commanded[cidx] = a_cmd
+                    step.set_mpc(cav, out.status, out.solve_us, out.iterations, out.slack_active,
+                                 out.mode, intervened)
+                    cav_steps += m
+                    fallbacks += int(is_fallback[out.status].sum())
+                    dt_c = time.perf_counter() - t_c
+                    cav_time += dt_c
+                    cav_step_us.append(dt_c * 1e6 / m)
             if progress is not None and steps % 600 == 0 and warmup_end < np.inf:
                 progress(min(1.0, (t - warmup_end) / wf.study.duration_s))
     finally:
@@ -230,10 +238,12 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
             tmp.cleanup()
 
     return RunResult(
-        scenario=sc, trajectory=cols.table(sc.scenario_id), depart_time_s=depart,
+        scenario=sc, trajectory=rec.table(sc.scenario_id), depart_time_s=depart,
         arrive_time_s=arrive, demand=demand,
         warmup_end_s=float(warmup_end) if warmup_end < np.inf else float("nan"),
         end_s=t, collisions=len({(a, b) for a, b, _ in collisions}),
         sumo_interventions=interventions, wall_time_s=time.perf_counter() - t_wall,
-        steps=steps, controller_time_s=ctrl_time,
+        steps=steps, controller_time_s=ctrl_time, cav_loop_time_s=cav_time,
+        cav_steps=cav_steps, fallback_steps=fallbacks, mpc_backend=note,
+        cav_step_us=np.asarray(cav_step_us),
     )

@@ -212,3 +212,17 @@ def shared_qp(params: ModeParameters, settings: MPCSettings) -> ModeQP:
         qp = _QP_CACHE[key] = ModeQP(params, settings)
     return qp
 
+
+
+def mode_arrays(settings: MPCSettings, mode: str) -> tuple[dict[str, np.ndarray], dict]:
+    """The constant vectors and scalars of one mode's QP, as the compiled backend consumes them
+    (contiguous float64 arrays; the same numbers the Python backend uses)."""
+    qp = shared_qp(settings.mode(mode), settings)
+    p = qp.params
+    arrays = {name: np.ascontiguousarray(v, dtype=np.float64) for name, v in (
+        ("times", qp.times_s), ("margin", qp.margin_m), ("e", qp.e), ("Ae", qp.Ae),
+        ("Pe", qp.Pe), ("l_base", qp.l_base), ("u_base", qp.u_base), ("q_base", qp.q_base))}
+    scalars = dict(n=qp.n_stages, time_headway_s=p.time_headway_s, gap_weight=p.gap_weight,
+                   distance_ref_m=p.distance_ref_m, distance_min_m=p.distance_min_m,
+                   slack_weight=p.slack_weight)
+    return arrays, scalars

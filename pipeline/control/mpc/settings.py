@@ -183,6 +183,10 @@ class MPCSettings:
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
     # Benchmark reference only: set up a brand-new OSQP problem at every step.
     naive_rebuild: bool = False
+    # Which implementation runs the traffic loop's CAVs (pipeline.control.mpc.fleet): "native"
+    # (compiled C, built on first use), "python" (the reference) or "auto" (native if a C
+    # compiler is available). Both give the same commands to 1e-6 m/s^2 (tested).
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         w = "MPCSettings"
@@ -200,6 +204,8 @@ class MPCSettings:
         _require(self.overspeed_decel_mps2 > 0, w, "overspeed_decel_mps2 must be > 0")
         _require(self.leader_brake_mps2 > 0, w, "leader_brake_mps2 must be > 0")
         _require(self.emergency_margin_m >= 0, w, "emergency_margin_m must be >= 0")
+        _require(self.backend in ("auto", "native", "python"), w,
+                 f"backend={self.backend!r} not in auto|native|python")
 
     def mode(self, name: str) -> ModeParameters:
         """The parameter column of METHOD 3.6 for ``name`` ("anticipative" | "connected")."""

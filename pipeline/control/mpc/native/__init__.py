@@ -1,0 +1,134 @@
+"""The compiled MPC fleet backend: ``mpc_fleet.c`` + OSQP's generated solvers, called via ctypes.
+
+Same contract as ``pipeline.control.mpc.fleet.PythonFleet`` (see fleet.py); same commands to
+1e-6 m/s^2 (``tests/unit/test_mpc_backends.py``). Built on first use by ``build.build`` (cached).
+Supports the production configuration only: OSQP warm start "previous" (the default), no naive
+rebuild; anything else raises ``BuildError`` so "auto" falls back to the Python backend.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from ctypes import POINTER, c_double, c_int32, c_void_p
+
+import numpy as np
+
+from pipeline.control.mpc.formulation import mode_arrays
+from pipeline.control.mpc.fleet import _Buffers, FleetOutput
+from pipeline.control.mpc.native.build import BuildError, build
+from pipeline.control.mpc.settings import OVERSPEED_TOL_MPS, MPCSettings
+
+__all__ = ["BuildError", "NativeFleet"]
+
+
+class _Mode(ctypes.Structure):
+    _fields_ = [("n", c_int32), ("pad", c_int32)] + [
+        (name, POINTER(c_double)) for name in
+        ("times", "margin", "e", "Ae", "Pe", "l_base", "u_base", "q_base")] + [
+        (name, c_double) for name in
+        ("time_headway_s", "gap_weight", "distance_ref_m", "distance_min_m", "slack_weight")]
+
+
+class _Scalars(ctypes.Structure):
+    _fields_ = [(name, c_double) for name in (
+        "stage_dt_s", "control_dt_s", "m1", "m2", "b1", "b2", "accel_min", "speed_min",
+        "overspeed_decel", "leader_brake", "emergency_margin", "standstill_speed",
+        "standstill_gap_extra", "standstill_hold_accel", "slack_active_tol", "max_plan_age_s",
+        "overspeed_tol", "inaccurate_max_residual")] + [
+        ("connected_enabled", c_int32), ("force_fail_every", c_int32)]
+
+
+_LIBS: dict[str, ctypes.CDLL] = {}
+
+
+def _load(path) -> ctypes.CDLL:
+    lib = _LIBS.get(str(path))
+    if lib is None:
+        lib = ctypes.CDLL(str(path))
+        lib.mpc_fleet_new.restype = c_void_p
+        lib.mpc_fleet_new.argtypes = [POINTER(_Mode), POINTER(_Mode), POINTER(_Scalars)]
+        lib.mpc_fleet_start.restype = ctypes.c_int
+        lib.mpc_fleet_start.argtypes = [c_void_p, c_int32]
+        lib.mpc_fleet_stop.restype = None
+        lib.mpc_fleet_stop.argtypes = [c_void_p, c_int32]
+        lib.mpc_fleet_free.restype = None
+        lib.mpc_fleet_free.argtypes = [c_void_p]
+        lib.mpc_fleet_step.restype = ctypes.c_int
+        lib.mpc_fleet_step.argtypes = [c_void_p, c_double, c_int32] + [c_void_p] * 16
+        _LIBS[str(path)] = lib
+    return lib
+
+
+class NativeFleet:
+    """Compiled backend: every MPC CAV of a step in one C call."""
+
+    backend = "native"
+
+    def __init__(self, settings: MPCSettings, force_fail_every: int = 0) -> None:
+        o = settings.osqp
+        if o.warm_start != "previous" or settings.naive_rebuild or not o.adaptive_rho_interval:
+            raise BuildError("the compiled backend supports OSQP warm_start='previous' with a "
+                             "fixed adaptive_rho_interval and no naive rebuild only")
+        self.settings = settings
+        self.library = build(settings)
+        self._lib = _load(self.library)
+        self._keep = []  # arrays the C side points into
+        modes = []
+        for name in ("anticipative", "connected"):
+            arr, scal = mode_arrays(settings, name)
+            self._keep.append(arr)
+            ptr = {k: v.ctypes.data_as(POINTER(c_double)) for k, v in arr.items()}
+            modes.append(_Mode(n=scal["n"], pad=0, **ptr, **{k: v for k, v in scal.items() if k != "n"}))
+        s = settings
+        (m1, m2), (b1, b2) = s.powertrain_slope_1_per_s, s.powertrain_intercept_mps2
+        sc = _Scalars(
+            stage_dt_s=s.stage_dt_s, control_dt_s=s.control_dt_s, m1=m1, m2=m2, b1=b1, b2=b2,
+            accel_min=s.accel_min_mps2, speed_min=s.speed_min_mps,
+            overspeed_decel=s.overspeed_decel_mps2, leader_brake=s.leader_brake_mps2,
+            emergency_margin=s.emergency_margin_m, standstill_speed=s.standstill_speed_mps,
+            standstill_gap_extra=s.standstill_gap_extra_m,
+            standstill_hold_accel=s.standstill_hold_accel_mps2,
+            slack_active_tol=s.slack_active_tol, max_plan_age_s=s.max_plan_age_s,
+            overspeed_tol=OVERSPEED_TOL_MPS, inaccurate_max_residual=o.inaccurate_max_residual,
+            connected_enabled=int(s.connected_enabled), force_fail_every=int(force_fail_every))
+        self._modes = modes
+        self._sc = sc
+        ptr = self._lib.mpc_fleet_new(ctypes.byref(modes[0]), ctypes.byref(modes[1]),
+                                      ctypes.byref(sc))
+        if not ptr:
+            raise BuildError("mpc_fleet_new failed (horizon too long or library/settings mismatch)")
+        self._ptr = ptr
+        self._buf = _Buffers()
+        self._u8 = np.zeros(64, np.uint8)
+
+    def __del__(self) -> None:
+        ptr, self._ptr = getattr(self, "_ptr", None), None
+        if ptr:
+            self._lib.mpc_fleet_free(ptr)
+
+    def start(self, slot: int, vehicle_id: str) -> None:
+        if self._lib.mpc_fleet_start(self._ptr, int(slot)) != 0:
+            raise MemoryError(f"mpc_fleet_start({slot}) failed")
+
+    def stop(self, slot: int) -> None:
+        self._lib.mpc_fleet_stop(self._ptr, int(slot))
+
+    def step(self, time_s: float, slot, position_m, speed_mps, accel_mps2, leader_rear_m,
+             leader_speed_mps, leader_accel_mps2, leader_slot, desired_speed_mps,
+             arrived) -> FleetOutput:
+        """Control every CAV of this step; see fleet.py for the arrays."""
+        m = len(slot)
+        out = self._buf.views(m)
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+        ins = [i64(slot), f64(position_m), f64(speed_mps), f64(accel_mps2), f64(leader_rear_m),
+               f64(leader_speed_mps), f64(leader_accel_mps2), i64(leader_slot),
+               f64(desired_speed_mps), np.ascontiguousarray(arrived, dtype=np.uint8)]
+        slack = out.slack_active.view(np.uint8)
+        rc = self._lib.mpc_fleet_step(
+            self._ptr, float(time_s), m, *[a.ctypes.data for a in ins],
+            out.accel_mps2.ctypes.data, out.status.ctypes.data, out.mode.ctypes.data,
+            out.iterations.ctypes.data, slack.ctypes.data, out.solve_us.ctypes.data)
+        if rc != 0:
+            raise ValueError("mpc_fleet_step: a slot was not started")
+        return out

@@ -1,0 +1,177 @@
+"""Build the compiled MPC fleet: OSQP-generated solvers + ``mpc_fleet.c`` -> one shared library.
+
+Steps (all local, no network):
+
+1. For each of the four fixed QP structures (anticipative / connected x hard / soft) an OSQP
+   problem is set up exactly as the Python backend sets up a vehicle's problem
+   (``osqp_backend.ModeWorkspace``), and OSQP's ``codegen`` (embedded mode 2: vector and rho
+   updates) writes its workspace as C (prefixes ``ah_``, ``as_``, ``ch_``, ``cs_``).
+2. OSQP's embedded C sources, shipped in the ``osqp`` wheel (``osqp/codegen/codegen_src``), are
+   compiled once per osqp version into objects (cached).
+3. The four workspaces, ``mpc_fleet.c`` and the OSQP objects are linked with the system C
+   compiler (``$CC``, default ``cc``), as ``pipeline/fmus.py`` builds the FMUs.
+
+The cache key is a hash of everything that determines the binary: the generated workspaces
+(hence every setting that shapes the QP), ``mpc_fleet.[ch]``, the OSQP sources, the compiler
+and flags. A build goes to a temporary folder and is renamed into place, so concurrent runs
+(one process per scenario) never see a half-written library. ``./dev`` builds the default
+settings' library; other settings build on first use (a few seconds).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import uuid
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+BUILD_ROOT = Path(os.environ.get("PIPELINE_MPC_BUILD_DIR", HERE / "_build"))
+# -ffp-contract=off: no fused multiply-add, so every operation rounds as numpy's does and the
+# compiled backend reproduces the Python one to rounding (the equivalence test needs 1e-6).
+CFLAGS = ["-O2", "-fPIC", "-ffp-contract=off", "-fno-fast-math"]
+PREFIXES = ("ah_", "as_", "ch_", "cs_")
+_CONFIGURE_H = ("#ifndef OSQP_CONFIGURE_H\n#define OSQP_CONFIGURE_H\n#define OSQP_ALGEBRA_BUILTIN\n"
+                "#define OSQP_EMBEDDED_MODE 2\n#endif\n")
+
+
+class BuildError(RuntimeError):
+    """The compiled backend cannot be built here (no compiler, no OSQP sources, ...)."""
+
+
+def osqp_sources() -> Path:
+    import osqp
+
+    src = Path(osqp.__file__).resolve().parent / "codegen" / "codegen_src"
+    if not (src / "src").is_dir() or not (src / "inc").is_dir():
+        raise BuildError(f"OSQP's C sources for codegen not found in {src}")
+    return src
+
+
+def _cc() -> str:
+    cc = os.environ.get("CC", "cc")
+    if shutil.which(cc) is None:
+        raise BuildError(f"no C compiler: '{cc}' not found (set CC, or use mpc.backend=\"python\")")
+    return cc
+
+
+def _run(cmd: list[str], cwd: Path | None = None) -> None:
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+    if res.returncode != 0:
+        raise BuildError(f"compile failed: {' '.join(cmd)}\n{res.stderr[-3000:]}")
+
+
+def _hash_files(h: "hashlib._Hash", files: list[Path], strip_comments: bool = False) -> None:
+    for f in sorted(files):
+        text = f.read_bytes()
+        if strip_comments:  # codegen stamps a date into a header comment
+            text = re.sub(rb"/\*.*?\*/", b"", text, flags=re.S)
+        h.update(f.name.encode())
+        h.update(text)
+
+
+def _generate(settings, out: Path) -> None:
+    """Write the four generated workspaces (``<prefix>workspace.[ch]``) into ``out``."""
+    from pipeline.control.mpc.formulation import shared_qp
+    from pipeline.control.mpc.osqp_backend import ModeWorkspace
+
+    for mode, (hard_p, soft_p) in (("anticipative", PREFIXES[:2]), ("connected", PREFIXES[2:])):
+        ws = ModeWorkspace(shared_qp(settings.mode(mode), settings), settings.osqp)
+        soft = ws._make_soft()  # set up from the base vectors, as the hard one
+        for handle, prefix in ((ws.hard, hard_p), (soft, soft_p)):
+            tmp = out / f"gen_{prefix}"
+            handle.solver.codegen(str(tmp), prefix=prefix, parameters="matrices",
+                                  force_rewrite=True, compile=False)
+            for suffix in ("workspace.c", "workspace.h"):
+                shutil.copy(tmp / f"{prefix}{suffix}", out / f"{prefix}{suffix}")
+            shutil.rmtree(tmp)
+
+
+def _osqp_objects(cc: str) -> list[Path]:
+    """OSQP's embedded sources compiled once per (sources, compiler, flags); cached."""
+    src = osqp_sources()
+    files = sorted((src / "src").glob("*.c")) + sorted((src / "inc").rglob("*.h"))
+    h = hashlib.sha256()
+    _hash_files(h, files)
+    h.update(_CONFIGURE_H.encode())
+    h.update(" ".join([cc, *CFLAGS]).encode())
+    key = h.hexdigest()[:16]
+    final = BUILD_ROOT / f"osqp-{key}"
+    if (final / "done").exists():
+        return sorted(final.glob("*.o"))
+    BUILD_ROOT.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".osqp-", dir=BUILD_ROOT))
+    try:
+        (tmp / "osqp_configure.h").write_text(_CONFIGURE_H)
+        for c in sorted((src / "src").glob("*.c")):
+            _run([cc, *CFLAGS, "-c", str(c), "-o", str(tmp / (c.stem + ".o")), "-I", str(tmp),
+                  "-I", str(src / "inc" / "public"), "-I", str(src / "inc" / "private")])
+        (tmp / "done").write_text("ok\n")
+        try:
+            os.replace(tmp, final)
+        except OSError:  # another process finished first
+            shutil.rmtree(tmp, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return sorted(final.glob("*.o"))
+
+
+def build(settings) -> Path:
+    """The compiled fleet library for ``settings`` (built if not cached). Raises BuildError."""
+    cc = _cc()
+    src = osqp_sources()
+    BUILD_ROOT.mkdir(parents=True, exist_ok=True)
+    gen = Path(tempfile.mkdtemp(prefix=".gen-", dir=BUILD_ROOT))
+    try:
+        try:
+            _generate(settings, gen)
+        except Exception as exc:  # noqa: BLE001 - codegen failure = backend unavailable
+            raise BuildError(f"OSQP codegen failed: {exc}") from exc
+        h = hashlib.sha256()
+        _hash_files(h, sorted(gen.glob("*workspace.*")), strip_comments=True)
+        _hash_files(h, [HERE / "mpc_fleet.c", HERE / "mpc_fleet.h"])
+        _hash_files(h, sorted((src / "src").glob("*.c")) + sorted((src / "inc").rglob("*.h")))
+        h.update(" ".join([cc, *CFLAGS]).encode())
+        key = h.hexdigest()[:20]
+        final = BUILD_ROOT / f"fleet-{key}.so"
+        if final.exists():
+            return final
+        objs = _osqp_objects(cc)
+        (gen / "osqp_configure.h").write_text(_CONFIGURE_H)
+        inc = ["-I", str(gen), "-I", str(HERE), "-I", str(src / "inc" / "public"),
+               "-I", str(src / "inc" / "private")]
+        out = gen / "fleet.so"
+        _run([cc, *CFLAGS, "-shared", *inc, str(HERE / "mpc_fleet.c"),
+              *[str(gen / f"{p}workspace.c") for p in PREFIXES], *map(str, objs), "-o", str(out),
+              "-lm"])
+        tmp_final = BUILD_ROOT / f".fleet-{key}-{uuid.uuid4().hex}.so"
+        shutil.move(str(out), tmp_final)
+        os.replace(tmp_final, final)
+        return final
+    finally:
+        shutil.rmtree(gen, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pipeline.control.mpc.native.build``: build for the default workflow (./dev)."""
+    from pipeline.config import load_workflow, mpc_settings
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    wf = load_workflow(args[0] if args else None)
+    try:
+        path = build(mpc_settings(wf))
+    except BuildError as exc:
+        print(f"compiled MPC not built ({exc}); runs will use the Python backend", file=sys.stderr)
+        return 0
+    print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
