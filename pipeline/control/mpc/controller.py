@@ -1,7 +1,7 @@
 """The Python backend's controller: one ``MPCController`` per CAV (METHOD section 3).
 
 The reference implementation: the compiled fleet backend (``native``) must reproduce its
-commands to 1e-6 m/s^2 (``tests/unit/test_mpc_backends.py``).
+commands to 1e-6 m/s^2 (``tests/integration/test_mpc_backends.py``).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The compiled MPC fleet backend: ``mpc_fleet.c`` + OSQP's generated solvers, called via ctypes.
 
 Same contract as ``pipeline.control.mpc.fleet.PythonFleet`` (see fleet.py); same commands to
-1e-6 m/s^2 (``tests/unit/test_mpc_backends.py``). Built on first use by ``build.build`` (cached).
+1e-6 m/s^2 (``tests/integration/test_mpc_backends.py``). Built on first use by ``build.build`` (cached).
 Supports the production configuration only: OSQP warm start "previous" (the default), no naive
 rebuild; anything else raises ``BuildError`` so "auto" falls back to the Python backend.
 """
