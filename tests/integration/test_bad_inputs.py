@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import pyarrow as pa
 import pytest
 
@@ -374,6 +375,94 @@ def test_corrupt_manifest_is_moved_aside_and_rebuilt(run_dir, capsys):
     assert f"energy/scenario_id={SID}" in manifest["partitions"]
     assert f"trajectories/scenario_id={SID}" in manifest["partitions"]
     assert list((run_dir / "quarantine").glob("manifest.json.*"))
+
+
+# ---- bad trajectories (from another tool) and broken FMUs -----------------------------------
+
+def _ok_vehicle(run_dir: Path) -> str:
+    energy = store.read_partition(run_dir, "energy", SID)
+    ok = energy.groupby("vehicle_id")["status"].agg(lambda s: (s == "ok").all())
+    return sorted(ok[ok].index)[0]
+
+
+def _damage(df, vid, column, how):
+    rows = df.index[df["vehicle_id"] == vid]
+    mid = rows[len(rows) // 2]
+    if how == "spike":
+        df.loc[mid, column] = 1000.0
+    elif how == "jump":
+        df.loc[rows[rows >= mid], column] += 500.0
+    elif how == "nan":
+        df.loc[mid, column] = float("nan")
+    elif how == "gap":
+        k = len(rows) // 2
+        df = df.drop(index=rows[k + 1:k + 21])  # 20 samples of this vehicle missing
+    return df
+
+
+TRAJECTORY_CASES = {
+    "speed-spike-1000-mps": ("speed_mps", "spike", r"failed: speed 1000(\.0)? m/s above"),
+    "position-jump-500-m": ("position_m", "jump", r"failed: position moved 50\d(\.\d)? m in one"),
+    "nan-speed": ("speed_mps", "nan", r"failed: NaN in speed_mps"),
+    "time-gap": ("time_s", "gap", r"failed: time gap of 2(\.1)? s"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TRAJECTORY_CASES))
+def test_bad_trajectory_fails_its_rows_only(case, run_dir, capsys):
+    column, how, pattern = TRAJECTORY_CASES[case]
+    good = store.read_partition(run_dir, "energy", SID).set_index(["vehicle_id", "powertrain"])
+    vid = _ok_vehicle(run_dir)
+    traj = store.read_partition(run_dir, "trajectories", SID).drop(columns="scenario_id")
+    bad = _damage(traj, vid, column, how)
+    # as written by another tool: no fingerprint; the energy partition is made again
+    store.write_partition(run_dir, "trajectories", SID,
+                          pa.Table.from_pandas(bad, preserve_index=False))
+    shutil.rmtree(store.partition_dir(run_dir, "energy", SID))
+    code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
+                        capsys)
+    assert code == ExitCode.ROWS_FAILED, err
+    assert "3 vehicle-powertrain row(s) failed" in err and "Traceback" not in err
+    energy = store.read_partition(run_dir, "energy", SID).set_index(["vehicle_id", "powertrain"])
+    mine = energy.loc[vid]
+    assert len(mine) == 3 and all(re.match(pattern, x) for x in mine["status"]), mine["status"]
+    assert mine["energy_mj"].isna().all()  # a failed row carries no numbers
+    others = energy.drop(index=vid, level=0)
+    cols = ["status", "distance_m", "energy_mj"]
+    pd.testing.assert_frame_equal(others[cols], good.drop(index=vid, level=0)[cols])
+    assert (energy["distance_m"].dropna() < 4000).all()  # no 1e308 positions turned into km
+
+
+def test_garbage_fmu_binary_stops_energy_before_anything(run_dir, tmp_path):
+    import zipfile
+
+    from pipeline import fmus
+    from pipeline.energy.stage import run_energy
+    from pipeline.errors import FmuCheckError
+
+    built = fmus.ensure_built(ROOT / "fmus")
+    dest = tmp_path / "fmus"
+    dest.mkdir()
+    for name, path in built.items():
+        shutil.copy(path, dest / path.name)
+    cv = dest / "cv.fmu"
+    with zipfile.ZipFile(cv) as zf:
+        members = {n: zf.read(n) for n in zf.namelist()}
+    members[f"binaries/{fmus.PLATFORM}/cv.so"] = os.urandom(100_000)
+    with zipfile.ZipFile(cv, "w") as zf:
+        for n, d in members.items():
+            zf.writestr(n, d)
+    assert fmus.stored_hash(cv) == fmus.stored_hash(built["cv"])  # the build hash is intact
+    shutil.rmtree(store.partition_dir(run_dir, "energy", SID))
+    before = snapshot(run_dir / "energy")
+    from pipeline.config import load_workflow
+    wf = load_workflow(SMOKE, [o for o in BASE if o != "--set"])
+    with pytest.raises(FmuCheckError) as err:
+        run_energy(wf, run_dir, workers=1, progress=False,
+                   fmu_paths={p: dest / f"{p}.fmu" for p in ("cv", "ev", "hev")})
+    assert err.value.exit_code == ExitCode.FMU_CHECK
+    assert "\n" not in str(err.value) and "cv.fmu: the FMU does not load" in str(err.value)
+    assert snapshot(run_dir / "energy") == before  # nothing evaluated, nothing written
 
 
 # ---- failed rows: which are retried ----------------------------------------------------------
