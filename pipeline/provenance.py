@@ -126,9 +126,12 @@ def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Fingerprint:
-    """What determined one partition (see the module docstring)."""
+    """What determined one partition (see the module docstring).
+
+    Equality is on the canonical JSON form, so a NaN setting equals itself (a plain dict
+    comparison says NaN != NaN and would call every such partition stale)."""
 
     dataset: str  # "trajectories" | "energy" | "fleet" | "report" | "scenarios"
     config: dict[str, Any] = field(default_factory=dict)
@@ -143,6 +146,13 @@ class Fingerprint:
     @property
     def digest(self) -> str:
         return hashlib.sha256(_canonical(self._body()).encode()).hexdigest()[:24]
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Fingerprint) and _canonical(self._body()) == _canonical(
+            other._body())
+
+    def __hash__(self) -> int:
+        return hash(self.digest)
 
     def to_json(self) -> str:
         return _canonical({**self._body(), "digest": self.digest})
@@ -167,7 +177,7 @@ class Fingerprint:
             _flatten(prefix, getattr(other, name), b)
         keys = sorted(set(a) | set(b))
         return [(k, a.get(k, "<unset>"), b.get(k, "<unset>")) for k in keys
-                if a.get(k, "<unset>") != b.get(k, "<unset>")]
+                if _canonical(a.get(k, "<unset>")) != _canonical(b.get(k, "<unset>"))]
 
     def shared(self) -> Fingerprint:
         """The part every partition of one dataset must agree on (not the grid point or the

@@ -23,6 +23,7 @@ marked ``converged = False`` with the reason, which the report shows.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 from pathlib import Path
 
@@ -151,6 +152,10 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
             change = table.loc[tr.scenario_id, "mean_travel_time_s"] / t_ref[(sc.flow_vph, sc.seed)] - 1
             history[sid].append((tr.cav_max_speed_mps, float(change)))
             trials[sid].append(tr)
+            if not math.isfinite(change):
+                # No vehicle crossed the control volume in the window (or none in the
+                # reference): nothing to normalise against; a NaN speed must not be tried.
+                continue
             if abs(change) <= n.tolerance or _insensitive(history[sid]):
                 continue
             nxt = _next_speed(history[sid], n.speed_min_mps, n.speed_max_mps)
@@ -166,7 +171,10 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
         k = min(range(len(history[sid])), key=lambda i: abs(history[sid][i][1]))
         best_v, best_c = history[sid][k]
         ok = abs(best_c) <= n.tolerance
-        if ok:
+        if not math.isfinite(best_c):
+            note = ("travel time undefined (no vehicle crossed the control volume in the "
+                    "measured window, here or in the all-human reference): not normalised")
+        elif ok:
             note = ""
         elif _insensitive(history[sid]):
             note = (f"closest {best_c:+.1%} after {len(history[sid])} trial(s); the fleet's "

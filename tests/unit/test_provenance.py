@@ -33,6 +33,13 @@ def test_difference_is_named_with_both_values():
     assert c == a and c.digest == a.digest
 
 
+def test_nan_setting_equals_itself():
+    a = Fingerprint("trajectories", scenario={"cav_max_speed_mps": float("nan")})
+    b = Fingerprint.from_json(a.to_json())
+    assert a == b and not a.differences(b)
+    assert a != Fingerprint("trajectories", scenario={"cav_max_speed_mps": 20.0})
+
+
 def test_fingerprint_and_checksums_survive_a_write(tmp_path):
     fp = Fingerprint("trajectories", config={"study.duration_s": 60.0})
     table = pa.table({"x": np.arange(50_000, dtype=float)})
