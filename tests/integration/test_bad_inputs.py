@@ -632,3 +632,25 @@ def test_killed_traffic_run_resumes_to_the_same_data(run_dir, tmp_path):
     for sid in store.list_partitions(run_dir, "trajectories"):
         fp = store.read_fingerprint(store.partition_path(run_dir, "trajectories", sid))
         assert manifest["partitions"][f"trajectories/scenario_id={sid}"]["digest"] == fp.digest
+
+
+def test_normalised_study_reruns_without_recomputing(tmp_path, capsys):
+    """A second `run study` of a normalised study finds everything done: the search replays
+    from its stored trials, no partition is stale, the data are unchanged. (A fresh folder:
+    normalisation widens the energy stage's speed bound, so the base run's energy would be
+    stale here, rightly.)"""
+    run_dir = tmp_path / "study"
+    args = ["run", "study", "-w", SMOKE, "--set", "study.penetrations=[0.0,0.5]",
+            "--set", "study.duration_s=150", "--set", "normalisation.enabled=true",
+            "--set", "normalisation.max_iterations=1", "--workers", "2", "-q",
+            "--out", str(run_dir)]
+    code, err = run_cli(args, capsys)
+    assert code == ExitCode.OK, err
+    data = {k: v for k, v in snapshot(run_dir).items()
+            if k.startswith(("trajectories/", "energy/", "scenarios/", "normalisation/"))
+            and not k.endswith("manifest.json")}
+    assert any(k.startswith("energy/scenario_id=f1500_p050") for k in data)
+    code, err = run_cli(args, capsys)
+    assert code == ExitCode.OK, err
+    again = {k: v for k, v in snapshot(run_dir).items() if k in data}
+    assert again == data
