@@ -44,7 +44,7 @@ import pyarrow.parquet as pq
 from scipy import stats
 
 from pipeline import store
-from pipeline.report import figures
+from pipeline.report import figures, statuses
 
 TARGET_PENETRATIONS = (0.0, 0.3, 0.7, 1.0)
 CONTROLLER_ORDER = ("mpc", "acc", "cacc")
@@ -370,6 +370,9 @@ def write_report(out_dir: Path) -> Path:
         powertrains = [p for p in ("cv", "ev", "hev") if p in set(f_sum["powertrain"])] + \
             sorted(set(f_sum["powertrain"]) - {"cv", "ev", "hev"})
 
+    if has_energy:  # what the energy figures leave out, before any of them
+        _attempt(idx, "Row statuses",
+                 lambda: idx.add(statuses.section(out_dir, rep, write_table)))
     # Main results first: what the researcher opens the report for.
     if f_sum is not None:
         top = f_sum[np.isclose(f_sum["flow_vph"], top_flow)]

@@ -1,5 +1,7 @@
 """Unit checks of the FMU builder's inputs (no compiler needed)."""
 
+import shutil
+
 import pytest
 
 from pipeline import fmus
@@ -31,9 +33,40 @@ def test_parameter_values_match_method_table():
         assert max(r * t for r, t in zip(rpm, nm)) * 0.10471975511965977 / 1e3 == pytest.approx(kw, rel=0.005)
 
 
-def test_source_hash_is_stable_and_model_specific():
-    assert fmus.source_hash("cv") == fmus.source_hash("cv")
-    assert fmus.source_hash("cv") != fmus.source_hash("ev")
+@pytest.fixture
+def model_copy(tmp_path, monkeypatch):
+    """A copy of vehicle_models/ that source_hash reads instead of the repository's."""
+    copy = tmp_path / "vehicle_models"
+    shutil.copytree(fmus.MODELS_DIR, copy)
+    monkeypatch.setattr(fmus, "MODELS_DIR", copy)
+    monkeypatch.setattr(fmus, "GLUE_DIR", copy / "fmi")
+    return copy
+
+
+def _flip_byte(path, offset=100):
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def test_source_hash_sees_one_changed_byte(model_copy):
+    real = {n: fmus.source_hash(n) for n in fmus.MODELS}
+    # computed with the monkeypatched folder: an unchanged copy hashes as the original
+    assert {n: fmus.source_hash(n) for n in fmus.MODELS} == real
+    assert len(set(real.values())) == 3  # model-specific
+    # one bit in one model's source: only that model's hash changes
+    _flip_byte(model_copy / "cv" / "model.c")
+    assert fmus.source_hash("cv") != real["cv"]
+    assert (fmus.source_hash("ev"), fmus.source_hash("hev")) == (real["ev"], real["hev"])
+    _flip_byte(model_copy / "cv" / "model.c")  # flipped back: the same hash again
+    assert fmus.source_hash("cv") == real["cv"]
+    # a parameter value (a file that is not C) counts as much as the code
+    params = model_copy / "ev" / "parameters.toml"
+    params.write_text(params.read_text().replace("2110.0", "2110.5", 1))
+    assert fmus.source_hash("ev") != real["ev"]
+    # the shared FMI glue is an input of every model
+    _flip_byte(model_copy / "fmi" / "fmi3_glue.c")
+    assert all(fmus.source_hash(n) != real[n] for n in fmus.MODELS)
 
 
 def test_unknown_model_is_rejected():
