@@ -20,8 +20,10 @@ raises :class:`pipeline.errors.FmuCheckError` on a load failure or a mismatch.
 FMU still fails, the reference results belong to another model version (regenerate them with
 ``python benchmarks/bench_fmu.py --write-reference`` when the model change is intended) and the
 command fails with ``ExitCode.FMU_CHECK``. The energy stage runs the same check once per worker
-process before it evaluates anything (``pipeline.energy.stage``); it costs about 10 ms per
-FMU (``python benchmarks/bench_fmu_check.py``).
+process before it evaluates anything (``pipeline.energy.stage``), and keeps the checked
+instance as the worker's runner, so the check adds only the reference cycles: 1-13 ms per FMU,
+about 20 ms per worker for all three, measured with ``python benchmarks/bench_fmu_check.py`` on
+a loaded 2-core machine (the unzip + load, 30-60 ms per FMU there, is paid by a worker anyway).
 """
 
 from __future__ import annotations

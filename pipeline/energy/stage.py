@@ -29,7 +29,8 @@ How the work is cut and why
   most ``energy.max_trace_error_mps``, else ``failed: trace not followed``); the statuses are
   those of :mod:`pipeline.energy.status`, counted per powertrain and reason in the summary line.
 * Before a worker evaluates anything it runs each FMU once through its reference cycles
-  (:func:`pipeline.fmus.check_fmu`, about 10 ms per FMU); an FMU that does not load or does not
+  (:func:`pipeline.fmus.check_fmu`, about 20 ms per worker for all three FMUs on top of
+  loading them, which a worker does anyway); an FMU that does not load or does not
   reproduce ``vehicle_models/<name>/reference_results.csv`` raises ``FmuCheckError``, and the
   driver stops the run at once with that one line (``ExitCode.FMU_CHECK``): a broken binary
   would otherwise fail every row of its powertrain.

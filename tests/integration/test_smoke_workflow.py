@@ -20,7 +20,7 @@ def test_smoke_study_end_to_end(tmp_path):
     cmd = [sys.executable, "-m", "pipeline.cli", "run", "study", "-w",
            str(ROOT / "workflows" / "smoke.toml"), "--out", str(out), "--workers", "2", "-q",
            "--set", "normalisation.enabled=true", "--set", "normalisation.max_iterations=1"]
-    subprocess.run(cmd, check=True, cwd=ROOT, timeout=900)
+    proc = subprocess.run(cmd, cwd=ROOT, timeout=900, capture_output=True, text=True)
     scen = pd.read_parquet(out / "scenarios.parquet")
     assert set(scen["penetration"]) == {0.0, 0.5}
     assert (scen["collisions"] == 0).all()
@@ -35,6 +35,11 @@ def test_smoke_study_end_to_end(tmp_path):
     assert not energy.duplicated(["scenario_id", "vehicle_id", "powertrain"]).any()
     ok = energy[energy["status"] == "ok"]
     assert len(ok) > 0
+    # exit 0 only if no row failed (e.g. an HEV that did not follow a trace); else ROWS_FAILED
+    from pipeline.energy.status import any_failed
+    from pipeline.errors import ExitCode
+    assert proc.returncode == (ExitCode.ROWS_FAILED if any_failed(energy) else ExitCode.OK), \
+        proc.stderr
     cv = ok[ok["powertrain"] == "cv"]["fuel_l_per_100km"]
     assert cv.between(2.0, 20.0).all()
     assert (out / "fleet.parquet").exists()
