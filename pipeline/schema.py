@@ -68,6 +68,6 @@ ENERGY = pa.schema(
         ("fuel_soc_corrected_l", pa.float64()),
         ("energy_mj", pa.float64()),  # fuel + electricity, as energy at the tank / battery
         ("max_trace_error_mps", pa.float64()),
-        ("status", pa.string()),  # "ok" or "failed: <reason>"
+        ("status", pa.string()),  # "ok", "excluded: ..." or "failed: ..." (pipeline/energy/status.py)
     ]
 )
