@@ -177,6 +177,7 @@ def test_trace_error_above_the_threshold_fails_the_row(sumo, fmu_pairs, tmp_path
         ok = grp[grp.max_trace_error_mps <= limit]
         assert fleet.loc[pt, "n_trace_not_followed"] == (grp.max_trace_error_mps > limit).sum()
         assert fleet.loc[pt, "n_ok"] == len(ok)
+        assert fleet.loc[pt, "n_all"] == len(ok)  # the rows summed into the fleet figures
         if len(ok):
             assert fleet.loc[pt, "energy_mj_per_km_all"] == pytest.approx(
                 ok.energy_mj.sum() / ok.distance_m.sum() * 1000)
