@@ -122,3 +122,17 @@ def test_raising_the_torque_rating_does_not_raise_no_load_losses(fmu_paths):
     assert base["engine_on"].max() == 0.0 and big["engine_on"].max() == 0.0
     assert base["motor_loss_energy_j"][-1] > 0.0
     assert big["motor_loss_energy_j"][-1] == pytest.approx(base["motor_loss_energy_j"][-1], rel=0.05)
+
+
+def test_every_powertrain_follows_a_kick_down_then_emergency_stop(fmu_paths):
+    """The traffic's humans accelerate hard and then brake at SUMO's -9 m/s^2 emergency
+    deceleration; every powertrain must follow within 0.2 m/s (issue 10). The CV used to lag
+    0.27 m/s: its brakes also had to stop the engine inertia reflected through first gear."""
+    up = 5.0 + 3.4 * np.arange(0.0, 3.0, DT_S)
+    down = up[-1] - 9.0 * np.arange(DT_S, 1.0 + 1e-9, DT_S)
+    v = np.concatenate([np.full(20, 5.0), up, down, np.full(20, down[-1])])
+    for name in ("cv", "ev", "hev"):
+        with PowertrainFMU(fmu_paths[name]) as r:
+            out = r.run_cycle(v, DT_S)
+        assert out["max_trace_error_mps"] <= 0.2, (name, out["max_trace_error_mps"])
+        assert abs(out["energy_balance_error"]) < 1e-9, (name, out["energy_balance_error"])

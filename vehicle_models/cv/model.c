@@ -146,7 +146,12 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
     if (g != cur) { s->time_since_shift_s = 0.0; s->gear = g + 1; }
     else s->time_since_shift_s += dt;
 
-    int coupled_t = vm_t / r * s->ratio[g] >= s->w_engage;
+    /* Panic braking beyond the service-brake limit (SUMO's -9 m/s^2 emergency stops): the
+     * lock-up clutch is released, as automatics do under ABS braking, so the brakes need not
+     * also stop the engine's inertia reflected through a low gear (up to ~10 % of the mass in
+     * first gear, which left the car up to 0.55 m/s too fast behind such a stop). */
+    int release = f_est < -s->road.brake_force_max_n;
+    int coupled_t = !release && vm_t / r * s->ratio[g] >= s->w_engage;
     double m_eff = coupled_t ? s->m_eff_kg[g] : s->m_eff_open_kg;
     s->cap_gear = g;
     Ctx ctx = {p, s};
@@ -155,7 +160,7 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
 
     double vm = st.v_mean_mps, F = st.force_n;
     double w_in = vm / r * s->ratio[g];
-    int coupled = w_in >= s->w_engage;
+    int coupled = !release && w_in >= s->w_engage;
     const Engine *e = &s->engine;
     double w_e, t_e, t_in, f_dl, clutch_w = 0.0;
     double aux = s->aux_mech_w;
