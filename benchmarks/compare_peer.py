@@ -141,7 +141,10 @@ def run_peer(name: str, speed_mps: np.ndarray) -> dict:
     t = np.arange(speed_mps.size) * DT_S
     cyc = fsim.Cycle.from_dict({"time_seconds": t.tolist(), "speed_meters_per_second": speed_mps.tolist()})
     params = fsim.SimParams.default().to_dict()
-    params["trace_miss_opts"] = "Error"
+    # FASTSim may fall behind a trace its (different) powertrain limits cannot follow, within
+    # its default tolerances (5 % / 100 m of distance); beyond them it raises. The distance it
+    # achieved is reported next to ours and energies are compared per km.
+    params["trace_miss_opts"] = "AllowChecked"
     sd = fsim.SimDrive(peer_vehicle(name), cyc, fsim.SimParams.from_dict(params))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -236,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                 try:
                     peer = run_peer(name, v)
                     row.update(peer_per_100km=peer["per_100km"], peer_status="ok",
+                               peer_distance_shortfall_pct=100 * (1 - peer["distance_m"] / ours["distance_m"]),
                                **{k: v for k, v in peer.items() if k.endswith("_loss_mj")})
                 except Exception as exc:  # FASTSim raises RuntimeError on a missed trace etc.
                     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
@@ -255,16 +259,18 @@ def main(argv: list[str] | None = None) -> int:
     print(epa[["powertrain", "vehicle_id", *loss_cols]].round(3).to_string(index=False))
     traf = df[df["scenario_id"] != "epa"]
     if not traf.empty:
-        print(f"\nTraffic trajectories ({traf['vehicle_id'].nunique()} per powertrain, {args.traffic}):")
+        n_traces = len(traf) // len(POWERTRAINS)
+        print(f"\nTraffic trajectories ({n_traces} per powertrain, {args.traffic}):")
         print(f"{'pt':<5}{'ok':>5}{'failed':>8}{'ratio mean':>12}{'std':>8}{'min':>8}{'max':>8}{'corr':>8}"
-              f"{'CAV impr. FMU %':>17}{'FASTSim %':>11}")
+              f"{'CAV impr. FMU %':>17}{'FASTSim %':>11}{'peer dist short max %':>23}")
         for name in POWERTRAINS:
             g = traf[traf["powertrain"] == name]
             ok = g[g["peer_status"] == "ok"]
             corr = float(np.corrcoef(ok["ours_per_100km"], ok["peer_per_100km"])[0, 1]) if len(ok) > 2 else float("nan")
             print(f"{name:<5}{len(ok):>5}{len(g) - len(ok):>8}{ok['ratio'].mean():>12.3f}{ok['ratio'].std():>8.3f}"
                   f"{ok['ratio'].min():>8.3f}{ok['ratio'].max():>8.3f}{corr:>8.3f}"
-                  f"{improvement_pct(ok, 'ours_per_100km'):>17.2f}{improvement_pct(ok, 'peer_per_100km'):>11.2f}")
+                  f"{improvement_pct(ok, 'ours_per_100km'):>17.2f}{improvement_pct(ok, 'peer_per_100km'):>11.2f}"
+                  f"{ok['peer_distance_shortfall_pct'].max():>23.2f}")
         failed = traf[traf["peer_status"] != "ok"]
         if not failed.empty:
             print("\nTraces FASTSim could not run (excluded from the ratios above, both models):")
