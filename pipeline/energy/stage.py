@@ -23,8 +23,16 @@ How the work is cut and why
   scenario's partition is written atomically by the driver (``store.write_partition``) only
   when all its chunks are back, after checking that it holds exactly vehicles x powertrains
   rows; a re-run skips scenarios whose partition exists and is newer than the trajectories.
-* Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` returns a status,
-  and a model error on one vehicle fails only that vehicle-powertrain row.
+* Bad trajectories never raise: :func:`pipeline.energy.cycle.build_cycle` checks each trace
+  and returns a status, and a model error on one vehicle fails only that vehicle-powertrain
+  row. A row is ``ok`` only if the model also followed the trace (``max_trace_error_mps`` at
+  most ``energy.max_trace_error_mps``, else ``failed: trace not followed``); the statuses are
+  those of :mod:`pipeline.energy.status`, counted per powertrain and reason in the summary line.
+* Before a worker evaluates anything it runs each FMU once through its reference cycles
+  (:func:`pipeline.fmus.check_fmu`, about 10 ms per FMU); an FMU that does not load or does not
+  reproduce ``vehicle_models/<name>/reference_results.csv`` raises ``FmuCheckError``, and the
+  driver stops the run at once with that one line (``ExitCode.FMU_CHECK``): a broken binary
+  would otherwise fail every row of its powertrain.
 
 Cluster and file system
 -----------------------
@@ -42,6 +50,7 @@ small battery imbalance (METHOD 6). ``electricity_kwh_per_100km`` is net battery
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import os
@@ -60,16 +69,31 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline import store
+from pipeline.energy import status as st
 from pipeline.energy.cycle import CycleRules, build_cycle
+from pipeline.errors import CorruptPartitionError, FmuCheckError, StaleError
+from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, file_sha256
 from pipeline.schema import ENERGY
 
 DEFAULT_RUNNER = "pipeline.energy.fmu_runner:PowertrainFMU"
+CONNECT_TIMEOUT_S = 10  # a wrong --scheduler fails in seconds, not after dask's 30 s
 
 # The runner's result keys copied into the energy table as they are.
 _RESULT_KEYS = ("distance_m", "duration_s", "fuel_l", "electricity_kwh", "soc_delta",
                 "fuel_soc_corrected_l", "energy_mj", "max_trace_error_mps")
 
-_TRAJECTORY_COLUMNS = ["vehicle_id", "time_s", "position_m", "speed_mps", "driver"]
+_TRAJECTORY_COLUMNS = ["vehicle_id", "time_s", "position_m", "speed_mps", "accel_mps2",
+                       "driver"]
+# Trajectories written by another tool may lack the stored acceleration: its check is skipped.
+_OPTIONAL_COLUMNS = {"accel_mps2"}
+
+
+def _columns_to_read(path: Path) -> list[str]:
+    try:
+        names = set(pq.read_schema(path).names)
+    except Exception:  # noqa: BLE001 - a damaged file is reported by the read itself
+        return _TRAJECTORY_COLUMNS
+    return [c for c in _TRAJECTORY_COLUMNS if c in names or c not in _OPTIONAL_COLUMNS]
 
 
 @dataclass(frozen=True)
@@ -99,14 +123,40 @@ def _load_factory(spec: str):
     return getattr(importlib.import_module(module), name)
 
 
-def _get_runner(spec: str, fmu_path: str):
+# Per-process record of the FMU reference checks: (fmu path, mtime_ns) -> the error, or None.
+_CHECKED: dict[tuple[str, int], FmuCheckError | None] = {}
+
+
+def _check_fmu_once(powertrain: str, fmu_path: str) -> None:
+    """Run the FMU's reference check the first time this process meets this file (version);
+    raise the (remembered) ``FmuCheckError`` if it failed. The checked instance is kept as this
+    thread's default runner, so the check costs no extra load."""
+    from pipeline.fmus import check_fmu
+
+    mtime = os.stat(fmu_path).st_mtime_ns
+    key = (fmu_path, mtime)
+    if key not in _CHECKED:
+        try:
+            inst = check_fmu(powertrain, Path(fmu_path))
+            _RUNNERS[(DEFAULT_RUNNER, fmu_path, mtime, threading.get_ident())] = inst
+            _CHECKED[key] = None
+        except FmuCheckError as exc:
+            _CHECKED[key] = FmuCheckError(f"{exc}; run `pipeline fmus build` to rebuild it")
+    if _CHECKED[key] is not None:
+        raise _CHECKED[key]
+
+
+def _get_runner(spec: str, fmu_path: str, powertrain: str):
     # mtime in the key: a rebuilt FMU must not be served by the instance of the old one. The
     # thread id: an FMU instance is not thread-safe, and a worker of an external cluster may
     # run several threads (ours run one, so this is still one instance per process).
     key = (spec, fmu_path, os.stat(fmu_path).st_mtime_ns, threading.get_ident())
     inst = _RUNNERS.get(key)
     if inst is None:
-        inst = _RUNNERS[key] = _load_factory(spec)(fmu_path)
+        _check_fmu_once(powertrain, fmu_path)
+        inst = _RUNNERS.get(key)  # the checked instance, for the default runner
+        if inst is None:
+            inst = _RUNNERS[key] = _load_factory(spec)(fmu_path)
     return inst
 
 
@@ -126,8 +176,18 @@ def _read_chunk(task: ChunkTask) -> pa.Table:
     if math.isfinite(hi_s):
         filters.append(("time_s", "<=", hi_s))
     # Dictionary-decoded strings cost more than the rest of the read together.
-    table = pq.read_table(path, columns=_TRAJECTORY_COLUMNS, filters=filters,
-                          read_dictionary=["vehicle_id", "driver"])
+    try:
+        table = pq.read_table(path, columns=_columns_to_read(path), filters=filters,
+                              read_dictionary=["vehicle_id", "driver"],
+                              page_checksum_verification=True)
+    except FileNotFoundError:
+        raise
+    except Exception:
+        reason = store.verify_file(path)
+        if reason is None:
+            raise
+        # The driver moves the file aside (the worker's retries must still find it).
+        raise CorruptPartitionError(path, reason) from None
     return table.unify_dictionaries().combine_chunks()
 
 
@@ -158,17 +218,38 @@ def _empty_result() -> dict[str, float]:
     return {k: math.nan for k in _RESULT_KEYS}
 
 
+def _judge(powertrain: str, out: dict, limit_mps: float) -> tuple[st.RowStatus, dict]:
+    """The row status and figures of one model result: ``ok`` only with finite figures and a
+    trace error within ``limit_mps``. A failed row keeps no energy figures (only, when the trace
+    was not followed, the error and the duration, which say by how much)."""
+    res = {k: float(out.get(k, math.nan)) for k in _RESULT_KEYS}
+    bad = [k for k in ("distance_m", "energy_mj", "max_trace_error_mps")
+           if not math.isfinite(res[k])]
+    if bad:
+        return st.Reason.MODEL_NON_FINITE(powertrain=powertrain, key=bad[0]), _empty_result()
+    err = res["max_trace_error_mps"]
+    if err > limit_mps:
+        kept = {**_empty_result(), "max_trace_error_mps": err, "duration_s": res["duration_s"]}
+        return st.Reason.TRACE_NOT_FOLLOWED(error=err, limit=float(limit_mps)), kept
+    return st.OK, res
+
+
 def evaluate_chunk(task: ChunkTask) -> pa.Table:
     """Run every vehicle of ``task`` through every powertrain; one row per pair (ENERGY).
 
     Runs on a dask worker. Per-vehicle problems become row statuses; only an unreadable
     partition or a missing runner module raises (and is retried by dask).
     """
+    # Every FMU passes its reference check in this process before any vehicle is evaluated.
+    for powertrain, fmu_path in task.fmu_paths:
+        _get_runner(task.runner, fmu_path, powertrain)
     table = _read_chunk(task)
     rows = _group_rows(table)
     t_all = table.column("time_s").to_numpy()
     x_all = table.column("position_m").to_numpy()
     v_all = table.column("speed_mps").to_numpy()
+    a_all = (table.column("accel_mps2").to_numpy(zero_copy_only=False)
+             if "accel_mps2" in table.column_names else None)
     if table.num_rows:
         drv = table.column("driver").chunk(0)
         driver_names = drv.dictionary.to_pylist() + [""]  # last entry: a missing driver
@@ -179,27 +260,27 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
         idx = rows.get(vid)
         if idx is None:
             outcome, driver = None, ""
-            status = "failed: no trajectory rows"
+            status = st.Reason.NO_ROWS()
         else:
             driver = driver_names[driver_codes[idx[0]]]
-            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules)
+            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules,
+                                  None if a_all is None else a_all[idx])
             status = outcome.status
         for powertrain, fmu_path in task.fmu_paths:
             res, row_status = _empty_result(), status
             if outcome is not None and outcome.ok:
                 cyc = outcome.cycle
                 try:
-                    out = _get_runner(task.runner, fmu_path).run_cycle(
+                    out = _get_runner(task.runner, fmu_path, powertrain).run_cycle(
                         cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
-                    res = {k: float(out.get(k, math.nan)) for k in _RESULT_KEYS}
-                    bad = [k for k in ("distance_m", "energy_mj") if not math.isfinite(res[k])]
-                    if bad:
-                        row_status = f"failed: {powertrain} model returned non-finite {bad[0]}"
-                        res = _empty_result()  # a failed row carries no half-valid numbers
+                    row_status, res = _judge(powertrain, out, task.rules.max_trace_error_mps)
+                except FmuCheckError:  # the FMU file changed under the run and is broken
+                    raise
                 except Exception as exc:  # one vehicle's model failure must not stop the run
                     if not isinstance(exc, ValueError):  # a rejected input leaves it usable
                         _drop_runner(task.runner, fmu_path)
-                    row_status = f"failed: {powertrain} model error: {type(exc).__name__}: {exc}"
+                    row_status = st.Reason.MODEL_ERROR(
+                        powertrain=powertrain, error=f"{type(exc).__name__}: {exc}")
             dist_m = res["distance_m"]
             per100 = 1e5 / dist_m if dist_m > 0 else math.nan
             cols["scenario_id"].append(task.scenario_id)
@@ -210,7 +291,7 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                 cols[k].append(res[k])
             cols["fuel_l_per_100km"].append(res["fuel_soc_corrected_l"] * per100)
             cols["electricity_kwh_per_100km"].append(res["electricity_kwh"] * per100)
-            cols["status"].append(row_status)
+            cols["status"].append(row_status.format())
     return pa.table(cols, schema=ENERGY)
 
 
@@ -229,7 +310,7 @@ def _plan_chunks(out_dir: Path, scenario_id: str, per_task: int) -> tuple[list[_
     each chunk's window covers a small part of the partition.
     """
     path = store.partition_path(out_dir, "trajectories", scenario_id)
-    t = pq.read_table(path, columns=["vehicle_id", "time_s"], read_dictionary=["vehicle_id"])
+    t = store.read_table(path, columns=["vehicle_id", "time_s"], read_dictionary=["vehicle_id"])
     t = t.unify_dictionaries().combine_chunks()
     if t.num_rows == 0:
         return [], 0
@@ -313,62 +394,169 @@ class _Progress:
             print(file=sys.stderr, flush=True)
 
 
-def _is_done(out_dir: Path, scenario_id: str) -> bool:
-    """An energy partition counts as done only if it is newer than its trajectories: a
-    scenario re-simulated by the traffic stage (e.g. by the normalisation search) must be
-    evaluated again rather than keep the energy of its previous trajectories."""
-    energy = store.partition_path(out_dir, "energy", scenario_id)
-    if not energy.exists():
-        return False
-    traj = store.partition_path(out_dir, "trajectories", scenario_id)
-    return energy.stat().st_mtime_ns >= traj.stat().st_mtime_ns
+def is_retryable(status: str) -> bool:
+    """Whether a failed row is a runtime or model failure that a rerun retries.
+
+    The rule: an exception inside the model (``failed: <pt> model error: ...``) or non-finite
+    model output (``failed: <pt> model returned non-finite ...``) may not happen again (a worker
+    out of memory, an FMU since rebuilt), so a partition holding such rows is not done and is
+    evaluated again by the next run. Failures that follow from the input data (a bad
+    trajectory, too short, trace not followed) are deterministic: kept, not retried."""
+    return st.parse_status(status).reason in (st.Reason.MODEL_ERROR,
+                                              st.Reason.MODEL_NON_FINITE)
+
+
+def _fmu_hashes(fmu_pairs) -> dict[str, str]:
+    from pipeline.fmus import stored_hash
+
+    return {p: stored_hash(Path(path)) or file_sha256(Path(path)) for p, path in fmu_pairs}
+
+
+def fingerprint(wf, rules: CycleRules, traj_digest: str, fmus: dict[str, str],
+                runner: str) -> Fingerprint:
+    """What determines one scenario's energy partition."""
+    return Fingerprint("energy", config={**config_keys(wf, "energy"), "runner": runner},
+                       scenario=dataclasses.asdict(rules), code=code_version("energy"),
+                       fmus=fmus, inputs={"trajectories": traj_digest})
+
+
+def _input_digest(out_dir: Path, sid: str, shared: Fingerprint,
+                  seen: dict[str, Fingerprint] | None = None) -> str:
+    """The trajectory partition's fingerprint digest (a file's SHA-256 if it has none: written
+    by another tool); ``StaleError`` if it was made under other traffic settings."""
+    path = store.partition_path(out_dir, "trajectories", sid)
+    fp = store.read_fingerprint(path)
+    if fp is not None and seen is not None:
+        seen[sid] = fp
+    if fp is None:
+        return file_sha256(path)
+    if fp.shared() != shared:
+        raise StaleError(f"{out_dir}: trajectories (e.g. {sid}) were made with "
+                         f"{describe_change(fp.shared(), shared)}; rerun the traffic stage "
+                         f"(`pipeline run traffic` or `run study`) with --rerun-stale to "
+                         f"recompute them, or choose a new --out")
+    return fp.digest
+
+
+def plan(wf, out_dir: Path, scenario_ids: list[str], fmu_pairs, runner: str,
+         rerun_stale: bool = False):
+    """Which scenarios to evaluate, before anything is written; ``StaleError`` when an energy
+    partition was made under other settings (unless ``rerun_stale``) or its trajectories were.
+
+    Returns (scenario ids to evaluate, the fingerprint each partition must have, the cycle
+    rules, the trajectories' stored fingerprints)."""
+    from pipeline.traffic.stage import expected_shared
+
+    shared = expected_shared(wf)
+    rules = _rules_by_scenario(wf, out_dir, scenario_ids)
+    fmus = _fmu_hashes(fmu_pairs)
+    upstream: dict[str, Fingerprint] = {}
+    want = {sid: fingerprint(wf, rules[sid], _input_digest(out_dir, sid, shared, upstream),
+                             fmus, runner)
+            for sid in scenario_ids}
+    orphans = sorted(set(store.list_partitions(out_dir, "energy")) - set(scenario_ids))
+    if orphans:
+        raise StaleError(f"{out_dir}: energy/scenario_id={orphans[0]} (and "
+                         f"{len(orphans) - 1} more) has no trajectory partition; rerun the "
+                         f"traffic stage, move it out of the folder, or choose a new --out")
+    todo, stale, retry = [], [], 0
+    for sid in scenario_ids:
+        path = store.partition_path(out_dir, "energy", sid)
+        if not path.exists():
+            todo.append(sid)
+            continue
+        try:
+            have = store.read_fingerprint(path)
+        except CorruptPartitionError as e:
+            print(f"energy: warning: {e}", file=sys.stderr)
+            todo.append(sid)
+            continue
+        if have != want[sid]:
+            stale.append((sid, have))
+        elif any(map(is_retryable, store.read_table(path, columns=["status"])
+                     .column("status").to_pylist())):
+            todo.append(sid)
+            retry += 1
+    if stale and not rerun_stale:
+        sid, have = stale[0]
+        why = (f"were made with {describe_change(have, want[sid])}" if have is not None
+               else "were made without a fingerprint (another version or tool)")
+        raise StaleError(f"{out_dir}: energy partitions (e.g. {sid}) {why}; rerun with "
+                         f"--rerun-stale to recompute the {len(stale)} stale partition(s), "
+                         f"or choose a new --out")
+    if retry:
+        print(f"energy: {retry} scenario(s) with model/runtime failures are evaluated again",
+              file=sys.stderr)
+    return sorted(todo + [sid for sid, _ in stale]), want, rules, upstream
 
 
 def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | None = None,
                progress: bool = True, *, fmu_paths: dict[str, Path] | None = None,
-               runner: str = DEFAULT_RUNNER) -> pd.DataFrame:
+               runner: str = DEFAULT_RUNNER, rerun_stale: bool = False) -> pd.DataFrame:
     """Evaluate every trajectory under ``out_dir`` with every powertrain; return the fleet table.
 
     ``scheduler`` is a dask scheduler address (else a local cluster of ``workers`` processes,
     default one per core). ``fmu_paths`` overrides the built FMUs (default:
     ``pipeline.fmus.ensure_built``); ``runner`` names the model class as ``module:Class`` and
     exists so that other model back-ends (or test doubles) can be plugged in.
-    Raises ``RuntimeError`` after writing every complete scenario if some chunk kept failing.
+    Holds the folder's lock; checks fingerprints first (``plan``). Raises after writing every
+    complete scenario if some chunk kept failing (``CorruptPartitionError`` for a damaged
+    trajectory file, which is moved to ``DIR/quarantine/``).
     """
+    out_dir = store.resolve_out(out_dir, create=False)
+    with store.output_lock(out_dir):
+        return _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner,
+                           rerun_stale)
+
+
+def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, rerun_stale):
     from pipeline.energy.aggregate import write_fleet
 
-    out_dir = Path(out_dir)
     scenario_ids = store.list_partitions(out_dir, "trajectories")
     if not scenario_ids:
         raise FileNotFoundError(f"{out_dir / 'trajectories'}: no trajectory partitions "
                                 f"(run the traffic stage first)")
-    if (out_dir / "energy").exists():
-        store.remove_stale_temporaries(out_dir / "energy")
-    todo = [s for s in scenario_ids if not _is_done(out_dir, s)]
+    powertrains = list(wf.energy.powertrains)
+    paths = fmu_paths if fmu_paths is not None else _default_fmu_paths(powertrains)
+    fmu_pairs = tuple((p, str(Path(paths[p]).resolve())) for p in powertrains)
+    todo, want, rules, upstream = plan(wf, out_dir, scenario_ids, fmu_pairs, runner,
+                                       rerun_stale)
+    store.remove_stale_temporaries(out_dir)
+    m = store.read_manifest(out_dir)
+    entries: dict[str, Fingerprint | None] = {
+        k: None for k in m.get("partitions", {}) if k.startswith("energy/")}
+    for sid in set(scenario_ids) - set(todo):
+        entries[f"energy/scenario_id={sid}"] = want[sid]
+    for sid, fp in upstream.items():  # a deleted manifest is rebuilt from the files
+        entries[f"trajectories/scenario_id={sid}"] = fp
+    stages = {**m.get("stages", {}), "energy": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    # The config of this run: its traffic keys agree with every trajectory's (checked above).
+    store.update_manifest(out_dir, entries, stages=stages, config=wf.to_dict(),
+                          workflow_file=wf.source, versions=store.versions())
     skipped = len(scenario_ids) - len(todo)
     if progress and skipped:
         print(f"energy: {skipped} scenario(s) already done, skipped", file=sys.stderr)
 
     if todo:
-        powertrains = list(wf.energy.powertrains)
-        paths = fmu_paths if fmu_paths is not None else _default_fmu_paths(powertrains)
-        fmu_pairs = tuple((p, str(Path(paths[p]).resolve())) for p in powertrains)
-        rules = _rules_by_scenario(wf, out_dir, todo)
         _run_tasks(out_dir, todo, rules, fmu_pairs, runner, wf.energy.vehicles_per_task,
-                   scheduler, workers, progress)
-    fleet = write_fleet(out_dir)
+                   scheduler, workers, progress, want)
+    energy_fps = {s: want[s] for s in scenario_ids}
+    fleet_fp = Fingerprint("fleet", code=code_version("fleet"),
+                           inputs={s: fp.digest for s, fp in sorted(energy_fps.items())})
+    fleet = write_fleet(out_dir, fingerprint=fleet_fp)
+    store.update_manifest(out_dir, {"fleet.parquet": fleet_fp})
     if progress and not fleet.empty:
-        # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here too.
-        n = fleet[["n_vehicles", "n_ok", "n_excluded", "n_failed"]].sum()
-        print(f"energy: {n['n_vehicles']} vehicle-powertrain rows: {n['n_ok']} ok, "
-              f"{n['n_excluded']} excluded (partial traverse), {n['n_failed']} failed "
-              f"(reasons in the status column of {out_dir / 'energy'})", file=sys.stderr)
+        # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here
+        # too, failures per powertrain and reason.
+        statuses = store.read_dataset(out_dir, "energy", columns=["powertrain", "status"])
+        print(st.summary_line(statuses, out_dir / "energy"), file=sys.stderr)
     return fleet
 
 
 def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRules],
                fmu_pairs: tuple[tuple[str, str], ...], runner: str, per_task: int,
-               scheduler: str | None, workers: int | None, progress: bool) -> None:
+               scheduler: str | None, workers: int | None, progress: bool,
+               fingerprints: dict[str, Fingerprint]) -> None:
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
@@ -377,7 +565,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
                                processes=True, dashboard_address=None)
         client = Client(cluster)
     else:
-        client = Client(scheduler)
+        client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
     try:
         if cluster is None:
             _check_shared_paths(client, [out_dir / "trajectories",
@@ -397,7 +585,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
             results[sid] = []
             n_evals += expected[sid]
             if not chunks:  # a scenario without vehicles is done: an empty partition
-                _write_scenario(out_dir, sid, [], 0)
+                _write_scenario(out_dir, sid, [], 0, fingerprints[sid])
             for k, chunk in enumerate(chunks):
                 task = ChunkTask(str(out_dir.resolve()), sid, chunk.vehicle_ids, rules[sid],
                                  fmu_pairs, runner, chunk.time_window_s)
@@ -406,10 +594,19 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
                 futures[fut] = sid
         meter = _Progress(len(futures), n_evals, progress)
         errors: list[str] = []
+        damaged: CorruptPartitionError | None = None
         for fut in as_completed(list(futures)):
             sid = futures.pop(fut)
             try:
                 table = fut.result()
+            except FmuCheckError:  # a worker's FMU check: nothing may be evaluated with it
+                client.cancel(list(futures))
+                raise
+            except CorruptPartitionError as exc:  # keep going; the file is moved aside below
+                damaged = damaged or exc
+                pending[sid] = -1
+                results.pop(sid, None)
+                continue
             except Exception as exc:  # the chunk failed on every retry: report, keep going
                 errors.append(f"{sid}: {type(exc).__name__}: {exc}")
                 pending[sid] = -1
@@ -423,8 +620,10 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
             pending[sid] -= 1
             meter.update(table.num_rows)
             if pending[sid] == 0:
-                _write_scenario(out_dir, sid, results.pop(sid), expected[sid])
+                _write_scenario(out_dir, sid, results.pop(sid), expected[sid], fingerprints[sid])
         meter.close()
+        if damaged is not None:
+            raise store.corrupt(damaged.path, damaged.args[1], out_dir)
         if errors:
             raise RuntimeError(f"energy: {len(errors)} chunk(s) failed after retries; their "
                                f"scenarios were not written (re-run to retry): "
@@ -451,7 +650,8 @@ def _check_shared_paths(client, paths: list[Path]) -> None:
                            f"file system under the same paths")
 
 
-def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_rows: int) -> None:
+def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_rows: int,
+                    fp: Fingerprint) -> None:
     table = pa.concat_tables(tables) if tables else ENERGY.empty_table()
     # Reconciliation: rows out == vehicles in x powertrains, each pair exactly once.
     if table.num_rows != expected_rows:
@@ -461,4 +661,5 @@ def _write_scenario(out_dir: Path, sid: str, tables: list[pa.Table], expected_ro
     if table.select(["vehicle_id", "powertrain"]).to_pandas().duplicated().any():
         raise AssertionError(f"energy {sid}: duplicated (vehicle, powertrain) rows")
     table = table.sort_by([("vehicle_id", "ascending"), ("powertrain", "ascending")])
-    store.write_partition(out_dir, "energy", sid, table)
+    store.write_partition(out_dir, "energy", sid, table, fp)
+    store.update_manifest(out_dir, {f"energy/scenario_id={sid}": fp})
