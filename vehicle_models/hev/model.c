@@ -195,23 +195,29 @@ static double hev_force_max(const void *ctx, double v) {
 }
 
 /* Engine-on operating point while propelling or standing still: load levelling on the optimal
- * operating line. Below the SOC target (or with a charge request) the running engine delivers at
- * least its efficient minimum load (the surplus charges the battery); above it, it follows the
- * demand down to the switch-off power, so a forced-on engine cannot overcharge. */
+ * operating line. The engine covers the ring power, the aux load, the electrical losses of the
+ * split path and the battery power the SOC feedback asks for (p_chg, > 0 charges): a few
+ * passes correct the engine power by the battery's deviation from that goal, so the feedback
+ * is not eaten by MG1/MG2 losses. With a charge request or below the SOC target the running
+ * engine delivers at least its efficient minimum load (the surplus charges the battery); above
+ * it, at least the switch-off power, so a forced-on engine cannot overcharge. */
 static Split propel_point(const Params *p, const ModelState *s, double w_r, double t_r_req, double p_dem,
-                          double w_lo, double w_hi, double vm, double t_m_lim) {
+                          double p_chg, double w_lo, double w_hi, double vm, double t_m_lim) {
     Split x;
+    const Battery *b = &s->battery;
     double p_floor = (s->charging || s->soc < p->soc_target) ? s->p_min_on_w : p->engine_off_power_w;
+    double p_b_goal = clampd(-p_chg, -b->power_charge_max_w, b->power_discharge_max_w);
     double p_e = clampd(p_dem, p_floor, s->p_e_max_w);
-    for (int pass = 0; pass < 2; pass++) {
+    for (int pass = 0; pass < 4; pass++) {
         double w_e = clampd(ool_speed(s, p_e), w_lo, w_hi);
         double t_e = mind(p_e / w_e, engine_torque_max_nm(&s->engine, w_e));
         x = split(p, s, w_r, t_r_req, w_e, t_e);
-        if (x.p_b < -s->battery.power_charge_max_w) p_e = maxd(0.05 * s->p_e_max_w, p_e + x.p_b + s->battery.power_charge_max_w);
-        else if (x.p_b > s->battery.power_discharge_max_w) p_e = mind(s->p_e_max_w, p_e + x.p_b - s->battery.power_discharge_max_w);
-        else break;
+        double p_next = clampd(p_e + x.p_b - p_b_goal, p_floor, s->p_e_max_w);
+        if (x.p_b < -b->power_charge_max_w) p_next = maxd(0.05 * s->p_e_max_w, p_e + x.p_b + b->power_charge_max_w);
+        if (fabs(p_next - p_e) < 20.0) break;
+        p_e = p_next;
     }
-    if (x.t_m > t_m_lim || x.p_b > s->battery.power_discharge_max_w) {
+    if (x.t_m > t_m_lim || x.p_b > b->power_discharge_max_w) {
         /* Demand near the limit: use the engine point of the capability table. */
         double w_e = clampd(cap_interp(s, s->cap_we_radps, vm), w_lo, w_hi);
         double t_e = mind(cap_interp(s, s->cap_te_nm, vm), engine_torque_max_nm(&s->engine, w_e));
@@ -269,7 +275,9 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
     int must_spin = fabs(w_r / rho) > s->w_g_max;
     double t_m_lim = machine_torque_limit_nm(&s->mg2, w_m);
 
-    /* Charge request with hysteresis around the target, the same in every driving mode. */
+    /* Charge request with hysteresis around the target, the same in every driving mode: set
+     * below soc_target - band, released above soc_target + band (a reserve for the next burst
+     * at the capability limit, where the battery must assist the engine). */
     if (s->soc < p->soc_target - p->soc_charge_band) s->charging = 1;
     else if (s->soc > p->soc_target + p->soc_charge_band) s->charging = 0;
     double p_chg = p->soc_feedback_gain_w * (p->soc_target - s->soc);
@@ -289,7 +297,7 @@ void model_step(const Params *p, ModelState *s, Outputs *y, double v_target, dou
 
     Split x;
     if (on) {
-        x = propel_point(p, s, w_r, t_r_req, p_dem, w_lo, w_hi, vm, t_m_lim);
+        x = propel_point(p, s, w_r, t_r_req, p_dem, p_chg, w_lo, w_hi, vm, t_m_lim);
     } else {
         x = engine_off_point(p, s, w_r, t_r_req, must_spin);
     }
