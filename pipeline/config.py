@@ -39,7 +39,9 @@ def _f(default: Any, lo: float | None = None, hi: float | None = None, choices: 
 class StudyConfig:
     name: str = _f("study")
     out: str = _f("runs/study", doc="output folder, relative to the current directory")
-    flows_vph: list[float] = _f([2000.0], lo=1.0, hi=4000.0, doc="input flow per lane")
+    flows_vph: list[float] = _f([2000.0], lo=1.0, hi=100_000.0,
+                               doc="input flow per lane (at most 4000) on the generated road; "
+                                   "on road.network the network's total demand")
     penetrations: list[float] = _f([0.0], lo=0.0, hi=1.0, doc="CAV share of vehicles, 0..1")
     seeds: list[int] = _f([1], lo=0, hi=2**31 - 1)
     duration_s: float = _f(3600.0, lo=10.0, hi=6 * 3600.0,
@@ -58,6 +60,13 @@ class RoadConfig:
                            doc="dropped at each end from every measure (METHOD 5)")
     cell_length_m: float = _f(50.0, lo=5.0, hi=1000.0, doc="space cell for density plots")
     cell_time_s: float = _f(10.0, lo=1.0, hi=600.0, doc="time cell for density plots")
+    # A user's SUMO scenario instead of the generated road (pipeline/traffic/network.py). Paths
+    # are relative to the current directory (like study.out) and stored resolved.
+    network: str = _f("", doc="SUMO .net.xml; empty = the generated single-lane road")
+    routes: list[str] = _f([], doc="SUMO route files (vehicles, trips, flows) for road.network")
+    measure_edges: list[str] = _f([], doc="control volume; default: each route minus "
+                                          "boundary_m at both ends")
+    files_sha256: str = _f("", doc="derived at load from the network and route files")
 
 
 @dataclass(frozen=True)
@@ -268,13 +277,41 @@ def load_workflow(path: str | Path | None, overrides: list[str] = ()) -> Workflo
     if not isinstance(mpc, dict):
         raise ConfigError(f"{where}: [mpc] must be a table")
     wf = Workflow(**sections, mpc=mpc, source=where)
+    wf = _road_files(wf, where)
     _cross_checks(wf, where)
     return wf
 
 
+def _road_files(wf: Workflow, where: str) -> Workflow:
+    """Resolve and check ``road.network / routes / measure_edges`` (a user's SUMO scenario)."""
+    r = wf.road
+    if r.files_sha256:
+        raise ConfigError(f"{where}: 'road.files_sha256' is derived from the files; do not set it")
+    if not r.network:
+        if r.routes or r.measure_edges:
+            raise ConfigError(f"{where}: 'road.routes' / 'road.measure_edges' need 'road.network'")
+        return wf
+    from pipeline.traffic.network import check_road_files
+
+    net = str(Path(r.network).resolve())
+    routes = [str(Path(p).resolve()) for p in r.routes]
+    try:
+        digest = check_road_files(net, routes, r.measure_edges, r.boundary_m, wf.study.duration_s,
+                                  where)
+    except ConfigError:
+        raise
+    except InputError as e:
+        raise ConfigError(str(e)) from None
+    return dataclasses.replace(wf, road=dataclasses.replace(r, network=net, routes=routes,
+                                                            files_sha256=digest))
+
+
 def _cross_checks(wf: Workflow, where: str) -> None:
     r, h = wf.road, wf.humans
-    if 2 * r.boundary_m >= r.length_m:
+    if not r.network and max(wf.study.flows_vph) > 4000.0:
+        raise ConfigError(f"{where}: 'study.flows_vph' = {max(wf.study.flows_vph)!r} is out of "
+                          f"range on the single-lane road; allowed float in [1.0, 4000.0]")
+    if not r.network and 2 * r.boundary_m >= r.length_m:
         raise ConfigError(f"{where}: 'road.boundary_m' = {r.boundary_m} leaves no control "
                           f"volume on a {r.length_m} m road; must be < road.length_m / 2")
     if h.desired_speed_below_mps >= r.speed_limit_mps:

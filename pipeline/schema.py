@@ -26,6 +26,8 @@ TRAJECTORY = pa.schema(
         ("qp_slack_active", pa.bool_()),
         ("mpc_mode", pa.string()),  # "anticipative" | "connected" | "free" | ""
         ("sumo_intervened", pa.bool_()),  # SUMO's realised accel differed from the command
+        ("edge_id", pa.string()),  # SUMO edge (":..." inside a junction); "road" on the default road
+        ("lane_index", pa.int8()),  # 0 = rightmost lane of the edge
     ]
 )
 
@@ -49,6 +51,10 @@ SCENARIO = pa.schema(
         ("wall_time_s", pa.float64()),
         ("n_vehicles", pa.int64()),
         ("n_cav", pa.int64()),
+        ("teleports", pa.int64()),  # SUMO teleports (0 on a healthy run; jams never teleport)
+        ("lane_changes", pa.int64()),  # in the window and control volume
+        ("lane_changes_per_veh_km", pa.float64()),
+        ("cav_fallback_share", pa.float64()),  # CAV steps on any MPC fallback / all CAV steps
     ]
 )
 

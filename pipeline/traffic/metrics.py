@@ -9,6 +9,16 @@
   window start and leave it before the window end (crossings interpolated between 0.1 s steps).
 - Headway: per vehicle, the mean space headway (front to front, m) while inside the control
   volume and within the window.
+
+On a user's network (``road.network``) positions are distances along each vehicle's own route,
+and the control volume is either ``road.measure_edges`` or, by default, each route minus
+``boundary_m`` at both ends ([boundary_m, route length - boundary_m] per vehicle, crossings
+interpolated as on the road). With ``measure_edges`` a vehicle enters the control volume at its
+first sample on a measured edge and leaves it at its first sample after its last one (or at its
+arrival): both are "first sample after the crossing", so the 0.1 s quantisation biases entry and
+exit alike and cancels in the travel time on average. Lane changes are counted where a vehicle's
+lane index changes within one edge, per vehicle-km driven, both inside the window and the
+control volume.
 """
 
 from __future__ import annotations
@@ -80,18 +90,98 @@ def cell_density(traj: pd.DataFrame, road_length_m: float, cell_m: float, cell_s
     return t_edges, x_edges, veh_per_km
 
 
+def _by_vehicle(traj: pd.DataFrame, cols: list[str]) -> dict[str, np.ndarray]:
+    """Columns sorted by (vehicle, time), plus ``same``: row i+1 is the same vehicle as row i."""
+    vid = traj["vehicle_id"].to_numpy()
+    order = np.lexsort((traj["time_s"].to_numpy(), vid))
+    out = {c: traj[c].to_numpy()[order] for c in cols}
+    out["vehicle_id"] = vid[order]
+    out["same"] = out["vehicle_id"][1:] == out["vehicle_id"][:-1]
+    return out
+
+
+def network_cv_mask(traj: pd.DataFrame, wf, route_length_m: dict[str, float]) -> np.ndarray:
+    """Rows inside the control volume of a user's network (see module docstring)."""
+    if wf.road.measure_edges:
+        return traj["edge_id"].isin(wf.road.measure_edges).to_numpy()
+    b = wf.road.boundary_m
+    x = traj["position_m"].to_numpy()
+    x_end = traj["vehicle_id"].map(route_length_m).to_numpy(float)
+    return (x >= b) & (x <= x_end - b)
+
+
+def network_travel_times(traj: pd.DataFrame, wf, route_length_m: dict[str, float],
+                         arrive_s: dict[str, float], t0_s: float, t1_s: float) -> pd.Series:
+    """Control-volume travel time (s) of every vehicle that crossed it within [t0, t1]."""
+    if not wf.road.measure_edges:
+        d = _by_vehicle(traj, ["time_s", "position_m"])
+        t, x, vid, same = d["time_s"], d["position_m"], d["vehicle_id"], d["same"]
+        x_end = pd.Series(vid).map(route_length_m).to_numpy(float)
+        res = {}
+        for name, thr in (("t_in", np.full(len(x), wf.road.boundary_m)),
+                          ("t_out", x_end - wf.road.boundary_m)):
+            cross = same & (x[:-1] < thr[:-1]) & (x[1:] >= thr[:-1])
+            i = np.flatnonzero(cross)
+            frac = (thr[i] - x[i]) / np.maximum(x[i + 1] - x[i], 1e-9)
+            res[name] = pd.Series(t[i] + frac * (t[i + 1] - t[i]), index=vid[i])
+        both = pd.concat(res, axis=1, join="inner")
+    else:
+        d = _by_vehicle(traj, ["time_s", "edge_id"])
+        t, vid, same = d["time_s"], d["vehicle_id"], d["same"]
+        cv = pd.Series(d["edge_id"]).isin(wf.road.measure_edges).to_numpy()
+        idx = np.flatnonzero(cv)
+        if not len(idx):
+            return pd.Series(dtype=float, name="travel_time_s")
+        g = pd.DataFrame({"vid": vid[idx], "i": idx}).groupby("vid", sort=False)["i"]
+        first, last = g.min(), g.max()
+        nxt = last.to_numpy() + 1
+        has_next = nxt < len(t)
+        has_next[has_next] &= vid[nxt[has_next]] == last.index.to_numpy()[has_next]
+        arr = last.index.map(lambda v: arrive_s.get(v, np.nan)).to_numpy(float)
+        t_out = np.where(has_next, t[np.minimum(nxt, len(t) - 1)], arr)
+        both = pd.DataFrame({"t_in": t[first.to_numpy()], "t_out": t_out}, index=first.index)
+    ok = (both["t_in"] >= t0_s) & (both["t_out"] <= t1_s)
+    return (both["t_out"] - both["t_in"])[ok].rename("travel_time_s")
+
+
+def lane_change_rate(traj: pd.DataFrame, mask: np.ndarray) -> tuple[int, float]:
+    """(lane changes, lane changes per vehicle-km) over the rows in ``mask``."""
+    sub = traj.loc[mask, ["vehicle_id", "time_s", "position_m", "edge_id", "lane_index"]]
+    d = _by_vehicle(sub, ["position_m", "edge_id", "lane_index"])
+    same = d["same"]
+    changes = int((same & (d["edge_id"][1:] == d["edge_id"][:-1])
+                   & (d["lane_index"][1:] != d["lane_index"][:-1])).sum())
+    km = float(np.diff(d["position_m"])[same].sum()) / 1000.0
+    return changes, (changes / km if km > 0 else float("nan"))
+
+
+def fallback_share(traj: pd.DataFrame) -> float:
+    """Share of CAV steps whose MPC status is a fallback (solver failure); NaN without MPC."""
+    st = traj.loc[traj["controller"] == "mpc", "qp_status"]
+    return float(st.str.startswith("fallback").mean()) if len(st) else float("nan")
+
+
 def scenario_row(run, traj: pd.DataFrame, wf) -> dict:
     """The SCENARIO-schema row of one run (see module docstring for the rules)."""
     sc = run.scenario
     t0 = run.warmup_end_s
     t1 = t0 + wf.study.duration_s
-    x_in, x_out = wf.road.boundary_m, wf.road.length_m - wf.road.boundary_m
     dep = np.fromiter(run.depart_time_s.values(), float)
     inserted = int(((dep >= t0) & (dep < t1)).sum())
     sched = run.demand.depart_s
     demanded = int(((sched >= t0) & (sched < t1)).sum())
-    tt = travel_times(traj, x_in, x_out, t0, t1)
-    m = window_mask(traj, x_in, x_out, t0, t1)
+    tm = traj["time_s"].to_numpy()
+    if wf.road.network:
+        tt = network_travel_times(traj, wf, run.route_length_m, run.arrive_time_s, t0, t1)
+        m = network_cv_mask(traj, wf, run.route_length_m) & (tm >= t0) & (tm <= t1)
+        n_lc, lc_rate = lane_change_rate(traj, m)
+        teleports = run.teleports
+    else:
+        x_in, x_out = wf.road.boundary_m, wf.road.length_m - wf.road.boundary_m
+        tt = travel_times(traj, x_in, x_out, t0, t1)
+        m = window_mask(traj, x_in, x_out, t0, t1)
+        # One lane, and --time-to-teleport -1 with --collision.action warn: SUMO cannot teleport.
+        n_lc, lc_rate, teleports = 0, 0.0, 0
     mean_speed = float(traj["speed_mps"].to_numpy()[m].mean()) if m.any() else float("nan")
     return {
         "scenario_id": sc.scenario_id, "flow_vph": sc.flow_vph, "penetration": sc.penetration,
@@ -104,4 +194,6 @@ def scenario_row(run, traj: pd.DataFrame, wf) -> dict:
         "sumo_interventions": run.sumo_interventions, "warmup_end_s": t0,
         "wall_time_s": run.wall_time_s, "n_vehicles": int(traj["vehicle_id"].nunique()),
         "n_cav": int(traj.loc[traj["driver"] == "cav", "vehicle_id"].nunique()),
+        "teleports": int(teleports), "lane_changes": n_lc, "lane_changes_per_veh_km": lc_rate,
+        "cav_fallback_share": fallback_share(traj),
     }

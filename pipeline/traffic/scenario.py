@@ -8,6 +8,7 @@ parameters cannot be changed at run time, so each human gets a vehicle type of t
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -15,6 +16,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from pipeline.config import Workflow
+from pipeline.traffic import network as network_mod
 
 LANE_ID = "road_0"
 CAV_INSERT_TYPE = "cav"  # every CAV enters under this type (see routes_xml)
@@ -48,6 +50,11 @@ class Demand:
     is_cav: np.ndarray  # bool
     desired_speed_mps: np.ndarray  # humans: drawn; CAVs: the scenario's CAV max speed
     cc1_s: np.ndarray  # humans: drawn desired time headway; CAVs: NaN
+    # A user's network (road.network): each vehicle's route (index into ``routes``) and the
+    # departure attributes carried over from the route files. None on the generated road.
+    route_index: np.ndarray | None = None
+    routes: tuple[tuple[str, ...], ...] = ()
+    depart_attrs: tuple[tuple[tuple[str, str], ...], ...] = ()
 
 
 def scenarios_of(wf: Workflow) -> list[Scenario]:
@@ -69,11 +76,61 @@ def demand_horizon_s(wf: Workflow) -> float:
     """Demand is generated beyond the measured window to cover the warm-up, which lasts until
     the first vehicle leaves (a free-flow traverse at the slowest desired speed, plus margin)."""
     slowest_mps = wf.road.speed_limit_mps - wf.humans.desired_speed_below_mps
-    return wf.study.duration_s + 1.5 * wf.road.length_m / slowest_mps + 60.0
+    length_m = wf.road.length_m
+    if wf.road.network:
+        net, fd = _files(wf)
+        length_m = max(net.route_length_m(r) for r in fd.routes)
+    return wf.study.duration_s + 1.5 * length_m / slowest_mps + 60.0
+
+
+@functools.lru_cache(maxsize=4)
+def _files_cached(network: str, routes: tuple[str, ...], digest: str):
+    net = network_mod.load_network(network)
+    return net, network_mod.load_demand(list(routes), net)
+
+
+def _files(wf: Workflow):
+    """The user's network and parsed route files (checked at load, see pipeline.config)."""
+    r = wf.road
+    return _files_cached(r.network, tuple(r.routes), r.files_sha256)
+
+
+def network_scale(wf: Workflow, flow_vph: float) -> float:
+    """``study.flows_vph`` against the route files' total rate (network.py: SUMO's --scale)."""
+    return flow_vph / _files(wf)[1].total_vph
+
+
+def _make_network_demand(wf: Workflow, sc: Scenario) -> Demand:
+    """The route files' vehicles, scaled to the scenario's flow; drivers drawn as on the road."""
+    rng = np.random.default_rng([sc.seed, int(round(sc.flow_vph))])
+    _, fd = _files(wf)
+    vehicles = network_mod.expand(fd, network_scale(wf, sc.flow_vph), demand_horizon_s(wf), rng)
+    n = len(vehicles)
+    # Same order of draws as the road (CAV lottery, desired speed, CC1), one per vehicle, from
+    # a stream that does not depend on the penetration: common random numbers.
+    u_cav = rng.random(n)
+    h = wf.humans
+    lo = wf.road.speed_limit_mps - h.desired_speed_below_mps
+    hi = wf.road.speed_limit_mps + h.desired_speed_above_mps
+    desired = rng.uniform(lo, hi, n)
+    cc1 = sample_cc1(rng, h, n)
+    is_cav = u_cav < sc.penetration
+    route_ids = {r: k for k, r in enumerate(fd.routes)}
+    return Demand(
+        vehicle_id=[f"{'c' if c else 'h'}{i:05d}" for i, c in enumerate(is_cav)],
+        depart_s=np.array([v.depart_s for v in vehicles]), is_cav=is_cav,
+        desired_speed_mps=np.where(is_cav, sc.cav_max_speed_mps, desired),
+        cc1_s=np.where(is_cav, np.nan, cc1),
+        route_index=np.array([route_ids[v.route] for v in vehicles], dtype=int),
+        routes=tuple(fd.routes), depart_attrs=tuple(v.attrs for v in vehicles))
 
 
 def make_demand(wf: Workflow, sc: Scenario) -> Demand:
-    """Poisson arrivals at the entry; each vehicle a CAV with probability ``penetration``."""
+    """Poisson arrivals at the entry; each vehicle a CAV with probability ``penetration``.
+
+    On a user's network (``road.network``) the vehicles are those of the route files instead."""
+    if wf.road.network:
+        return _make_network_demand(wf, sc)
     # The stream depends on (seed, flow) only, not on the penetration, so scenarios that differ
     # only in penetration see the same arrivals and the same human drivers: differences between
     # them are due to the CAVs, not to resampled demand (common random numbers).
@@ -144,7 +201,10 @@ def network_xml(length_m: float, speed_limit_mps: float) -> str:
 
 
 def network_path(wf: Workflow, work_dir: Path) -> Path:
-    """The committed network for the study's default road, else one generated into work_dir."""
+    """The user's network, the committed one for the study's default road, else one generated
+    into work_dir."""
+    if wf.road.network:
+        return Path(wf.road.network)
     committed = TRAFFIC_DIR / "road.net.xml"
     text = network_xml(wf.road.length_m, wf.road.speed_limit_mps)
     if committed.exists() and committed.read_text() == text:
@@ -170,8 +230,11 @@ def routes_xml(wf: Workflow, sc: Scenario, demand: Demand) -> str:
     w99 = dict(carFollowModel="W99", cc2=h.cc2_m, cc3=h.cc3_s, cc4=h.cc4_mps, cc5=h.cc5_mps,
                cc6=h.cc6, cc7=h.cc7_mps2, cc8=h.cc8_mps2, cc9=h.cc9_mps2)
     limit = wf.road.speed_limit_mps
-    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>",
-             f'    <route id="r" edges="{EDGE_ID}"/>']
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<routes>"]
+    if demand.route_index is None:
+        lines.append(f'    <route id="r" edges="{EDGE_ID}"/>')
+    else:
+        lines += [f'    <route id="r{k}" edges="{" ".join(r)}"/>' for k, r in enumerate(demand.routes)]
     cav_factor = sc.cav_max_speed_mps / limit
     # Every CAV is inserted under one W99 type with VISSIM's default CC1 (0.9 s): it enters as
     # close as an attentive human would, so no controller's capacity is capped by SUMO's
@@ -193,10 +256,13 @@ def routes_xml(wf: Workflow, sc: Scenario, demand: Demand) -> str:
         lines.append(
             f"    <vType {_attrs(id='t' + vid, speedFactor=f'{v_des / limit:.5f}', minGap=h.cc0_m, cc1=f'{cc1:.4f}', **common, **w99, **action)}/>"
         )
-    for vid, cav, dep in zip(demand.vehicle_id, demand.is_cav, demand.depart_s):
+    for i, (vid, cav, dep) in enumerate(zip(demand.vehicle_id, demand.is_cav, demand.depart_s)):
         vtype = CAV_INSERT_TYPE if cav else "t" + vid
-        lines.append(f'    <vehicle id="{vid}" type="{vtype}" route="r" depart="{dep:.1f}" '
-                     f'departSpeed="desired" departLane="first"/>')
+        if demand.route_index is None:
+            lines.append(f'    <vehicle id="{vid}" type="{vtype}" route="r" depart="{dep:.1f}" '
+                         f'departSpeed="desired" departLane="first"/>')
+        else:
+            lines.append(f'    <vehicle {_attrs(id=vid, type=vtype, route=f"r{demand.route_index[i]}", depart=f"{dep:.1f}", **dict(demand.depart_attrs[i]))}/>')
     lines.append("</routes>")
     return "\n".join(lines) + "\n"
 
@@ -211,7 +277,9 @@ def sumo_args(net: Path, routes: Path, wf: Workflow, sc: Scenario) -> list[str]:
         "--seed", str(sc.seed),
         # Collisions are detected and reported, never resolved by teleporting (which would
         # hide them); the run continues so every collision is counted.
-        "--collision.action", "warn", "--collision.check-junctions", "false",
+        "--collision.action", "warn", "--collision.check-junctions",
+        # A user's network has junctions where lanes merge: check collisions there too.
+        "true" if wf.road.network else "false",
         "--time-to-teleport", "-1",
         "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
         "--max-depart-delay", "-1",

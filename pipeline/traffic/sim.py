@@ -95,6 +95,10 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
 
     The run lasts until ``duration_s`` after the warm-up end (the first arrival at the exit).
     """
+    if wf.road.network:  # a user's SUMO network: the multi-lane loop
+        from pipeline.traffic.netsim import run_network_scenario
+
+        return run_network_scenario(wf, sc, work_dir, controller_factory, progress)
     import libsumo as traci  # imported here: one simulation per process, never at import time
 
     t_wall = time.perf_counter()
@@ -221,7 +225,8 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
                      gap_m=gap.astype(np.float32), leader_id=leaders, driver=drivers,
                      controller=ctrl_names, qp_status=qp_status, qp_solve_us=qp_us,
                      qp_iterations=qp_it, qp_slack_active=qp_slack, mpc_mode=mode,
-                     sumo_intervened=intervened)
+                     sumo_intervened=intervened, edge_id=[scn.EDGE_ID] * n,
+                     lane_index=np.zeros(n, np.int8))
             if progress is not None and steps % 600 == 0 and warmup_end < np.inf:
                 progress(min(1.0, (t - warmup_end) / wf.study.duration_s))
     finally:

@@ -42,7 +42,8 @@ def run_one(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
     traj = run.trajectory
     store.write_partition(out_dir, "trajectories", sc.scenario_id, traj)
     row = metrics.scenario_row(run, traj.select(
-        ["vehicle_id", "time_s", "position_m", "speed_mps", "driver"]).to_pandas(), wf)
+        ["vehicle_id", "time_s", "position_m", "speed_mps", "driver", "controller", "qp_status",
+         "edge_id", "lane_index"]).to_pandas(), wf)
     row["controller_time_s"] = run.controller_time_s
     row["steps"] = run.steps
     store.write_table_atomic(pa.Table.from_pylist([{k: row[k] for k in SCENARIO.names}],
