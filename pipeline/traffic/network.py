@@ -358,10 +358,6 @@ def check_road_files(network: str, routes: list[str], measure_edges: list[str],
                                  f"{net.route_length_m(r):.0f} m, no longer than 2 x "
                                  f"road.boundary_m ({boundary_m}); set road.measure_edges "
                                  f"or a smaller road.boundary_m")
-    if demand.span_s[1] - demand.span_s[0] < duration_s:
-        raise InputError(f"{where}: the route files' demand lasts "
-                         f"{demand.span_s[1] - demand.span_s[0]:.0f} s, shorter than "
-                         f"study.duration_s ({duration_s}); extend the flows' end")
     h = hashlib.sha256()
     for p in (network, *routes):
         h.update(Path(p).read_bytes())

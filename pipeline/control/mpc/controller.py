@@ -44,6 +44,11 @@ class MPCController:
         self._plan_u = np.zeros(0)
         self.n_steps = 0
         self._grid_cache: dict[int, np.ndarray] = {}
+        # Leader-change bookkeeping (see _relax_for_new_leader).
+        self._prev_leader_id: str | None = None
+        self._relax_leader_id: str | None = None
+        self._prev_gap_m = math.inf
+        self._relax_binding = False
         # Set the OSQP problems up now (a few hundred us each), not inside a control step.
         self._workspace("anticipative")
         if settings.connected_enabled:
@@ -104,6 +109,14 @@ class MPCController:
         d1 = (v + v1) / 2 * tau
         if room - d1 - v1 * v1 / (2 * b_e) >= 0.0:
             return accel
+        if self._relax_leader_id is not None and self._relax_leader_id == leader.vehicle_id:
+            # Leader change (see _relax_for_new_leader): brake only as much as the check needs,
+            # the largest command that passes it. With w = v + a tau the check reads
+            # w^2 / (2 b_e) + w tau / 2 <= room - v tau / 2, solved for w.
+            rhs = room - v * tau / 2
+            if rhs > 0.0:
+                w = b_e * (-tau / 2 + math.sqrt(tau * tau / 4 + 2 * rhs / b_e))
+                return max(s.accel_min_mps2, min(accel, (w - v) / tau))
         # Emergency law: decelerate so the stop happens within the room left after the lag.
         avail = room - v * s.control_dt_s
         if avail <= 0.05:
@@ -116,6 +129,44 @@ class MPCController:
         t = np.arange(n + 1) * self.settings.stage_dt_s
         s, v = predict_constant_accel(ego.position_m, ego.speed_mps, accel, t, 0.0, max(ego.speed_mps, 0.0) + 50)
         return Plan(self.vehicle_id, time_s, self.settings.stage_dt_s, s, v)
+
+    def _relax_for_new_leader(self, leader: LeaderInfo, gap_m: float, v0: float,
+                              times_s: np.ndarray, bound: np.ndarray) -> None:
+        """Relax the gap bound for a leader that has just become the PV (in place).
+
+        A cut-in, a merging car or the ego's own lane change can put the new PV closer than the
+        chance constraint allows at every stage the ego can still influence; with its linear
+        1e6 slack weight the QP would then brake at u_min to shave metres of slack. Instead,
+        from the step the PV changes until the unrelaxed bound is reachable again, each stage's
+        bound is no tighter than where the ego gets braking at ``cut_in_decel_mps2`` from now,
+        capped at the PV's own hard-braking floor minus ``emergency_margin_m``: harder braking
+        remains only where the PV could physically be hit, and the kinematic safety check brakes
+        only as much as it needs (``_safe_command``) instead of applying its emergency law. The
+        episode ends at the first step where neither relief changes anything. The slacks
+        (METHOD 3.4) still take any remainder. The prediction itself always starts from the new PV's measured state.
+
+        "Just become the PV": a different vehicle nearer than the previous PV (a leader that
+        leaves is replaced by a farther one and needs no relief), or a PV after a step without
+        one. Not at the controller's first step: insertion gaps are SUMO's, as on the
+        single-lane road, whose results this rule leaves unchanged.
+        """
+        s = self.settings
+        lid = leader.vehicle_id
+        prev = self._prev_leader_id
+        if (s.cut_in_decel_mps2 > 0.0 and self.n_steps > 1 and lid != prev
+                and (prev is None or gap_m < self._prev_gap_m)):
+            self._relax_leader_id = lid
+        self._prev_leader_id, self._prev_gap_m = lid, gap_m
+        self._relax_binding = False
+        if self._relax_leader_id != lid:
+            self._relax_leader_id = None
+            return
+        reach = braking_floor(0.0, v0, s.cut_in_decel_mps2, times_s)
+        floor = braking_floor(gap_m, leader.speed_mps, s.leader_brake_mps2,
+                              times_s) - s.emergency_margin_m
+        np.minimum(reach, floor, out=reach)
+        self._relax_binding = bool((reach > bound).any())
+        np.maximum(bound, reach, out=bound)
 
     # -- the step --------------------------------------------------------------------------
 
@@ -148,6 +199,8 @@ class MPCController:
             # that path and remain slow (a known limit).
             v_max = v0
         if leader is None:
+            self._prev_leader_id = self._relax_leader_id = None
+            self._relax_binding = False
             mode = MPCMode.FREE
         elif (s.connected_enabled and leader.is_cav and leader.plan is not None
               and 0.0 <= time_s - leader.plan.time_s <= s.max_plan_age_s + 1e-9):
@@ -208,6 +261,8 @@ class MPCController:
                 np.minimum(s_low, s_r[1:], out=s_low)
                 np.maximum(s_alpha, s_low, out=s_alpha)
                 np.subtract(s_alpha, p.distance_min_m, out=u[qp.rSAFE])
+                self._relax_for_new_leader(leader, leader.rear_position_m - ego.position_m, v0,
+                                           qp.times_s[1:], u[qp.rSAFE])
                 ref = s_r[1:] - p.distance_ref_m
                 # Never reference a position beyond free driving at v_max (the free-road
                 # reference): a gap target that v_max makes unreachable only presses the
@@ -237,6 +292,8 @@ class MPCController:
             safe = self._safe_command(accel, ego, leader)
             if safe < accel:
                 accel, status = safe, QPStatus.SAFETY_OVERRIDE
+            elif not self._relax_binding:
+                self._relax_leader_id = None  # leader-change episode over (or never begun)
             self._plan_time_s = time_s
             self._plan_u = z[2 * n:3 * n].copy()
             pos = np.empty(n + 1)

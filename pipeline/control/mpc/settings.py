@@ -180,6 +180,11 @@ class MPCSettings:
     standstill_gap_extra_m: float = 1.0
     standstill_hold_accel_mps2: float = -1.0
     slack_active_tol: float = 1e-2  # a slack above this (m or m/s) counts as active
+    # Leader change (cut-in, merge, lane change): a new leader closer than the chance constraint
+    # allows is followed at the gap that braking at this rate can open, never closer than its
+    # own hard-braking floor (see MPCController._relax_for_new_leader). 3 m/s^2 is firm but
+    # comfortable (ISO 15622 lets an ACC brake at up to 3.5 m/s^2 on its own); 0 switches off.
+    cut_in_decel_mps2: float = 3.0
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
     # Benchmark reference only: set up a brand-new OSQP problem at every step.
     naive_rebuild: bool = False
@@ -198,6 +203,8 @@ class MPCSettings:
         _require(self.alpha_ramp_s > 0, w, "alpha_ramp_s must be > 0")
         _require(0 < self.max_plan_age_s <= 10, w, f"max_plan_age_s={self.max_plan_age_s} not in (0, 10]")
         _require(self.overspeed_decel_mps2 > 0, w, "overspeed_decel_mps2 must be > 0")
+        _require(0 <= self.cut_in_decel_mps2 <= -self.accel_min_mps2, w,
+                 f"cut_in_decel_mps2={self.cut_in_decel_mps2} not in [0, -accel_min_mps2]")
         _require(self.leader_brake_mps2 > 0, w, "leader_brake_mps2 must be > 0")
         _require(self.emergency_margin_m >= 0, w, "emergency_margin_m must be >= 0")
 

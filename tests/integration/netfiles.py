@@ -1,0 +1,41 @@
+"""SUMO files written by the multi-lane tests themselves (not the shipped freeway3).
+
+A straight two-lane edge ``a`` that narrows to the one-lane edge ``b``: only lane 0 of ``a``
+continues, so a vehicle on lane 1 must merge into lane 0 before the end of ``a`` (SUMO's
+strategic lane change). Written as plain XML without internal junction lanes (what
+``netconvert --no-internal-links`` writes), so the tests need only libsumo.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+SPEED_MPS = 25.0
+
+
+def two_lane_net(path: Path, a_m: float = 400.0, b_m: float = 400.0) -> Path:
+    a, e = f"{a_m:.2f}", f"{a_m + b_m:.2f}"
+    path.write_text(f"""<?xml version="1.0" encoding="UTF-8"?>
+<net version="1.20" limitTurnSpeed="5.50">
+    <location netOffset="0.00,0.00" convBoundary="0.00,0.00,{e},0.00" origBoundary="0.00,0.00,{e},0.00" projParameter="!"/>
+    <edge id="a" from="j0" to="j1" priority="1">
+        <lane id="a_0" index="0" speed="{SPEED_MPS}" length="{a}" shape="0.00,-4.80 {a},-4.80"/>
+        <lane id="a_1" index="1" speed="{SPEED_MPS}" length="{a}" shape="0.00,-1.60 {a},-1.60"/>
+    </edge>
+    <edge id="b" from="j1" to="j2" priority="1">
+        <lane id="b_0" index="0" speed="{SPEED_MPS}" length="{b_m:.2f}" shape="{a},-4.80 {e},-4.80"/>
+    </edge>
+    <junction id="j0" type="dead_end" x="0.00" y="0.00" incLanes="" intLanes="" shape="0.00,0.00 0.00,-6.40"/>
+    <junction id="j1" type="priority" x="{a}" y="0.00" incLanes="a_0 a_1" intLanes="" shape="{a},0.00 {a},-6.40">
+        <request index="0" response="0" foes="0" cont="0"/>
+    </junction>
+    <junction id="j2" type="dead_end" x="{e}" y="0.00" incLanes="b_0" intLanes="" shape="{e},-6.40 {e},0.00"/>
+    <connection from="a" to="b" fromLane="0" toLane="0" dir="s" state="M"/>
+</net>
+""")
+    return path
+
+
+def routes(path: Path, body: str) -> Path:
+    path.write_text(f'<?xml version="1.0" encoding="UTF-8"?>\n<routes>\n{body}\n</routes>\n')
+    return path

@@ -1,0 +1,147 @@
+"""Multi-lane scenarios from SUMO files the tests write themselves, in real SUMO (libsumo)."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline import store
+from pipeline.config import load_workflow, mpc_settings
+from pipeline.traffic import scenario as scn
+from pipeline.traffic.sim import run_scenario
+from tests.integration.netfiles import routes, two_lane_net
+
+pytestmark = pytest.mark.integration
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _workflow(tmp_path: Path, route_body: str, extra: str = "", study: str = "") -> Path:
+    net = two_lane_net(tmp_path / "t.net.xml")
+    rou = routes(tmp_path / "t.rou.xml", route_body)
+    wf = tmp_path / "t.toml"
+    wf.write_text(f"""[study]
+name = "t"
+out = "{tmp_path / 'out'}"
+duration_s = 20
+{study}
+[road]
+network = "{net}"
+routes = ["{rou}"]
+boundary_m = 50
+{extra}
+""")
+    return wf
+
+
+CUT_IN = """    <route id="ab" edges="a b"/>
+    <vehicle id="follower" route="ab" depart="0" departLane="0" departPos="30" departSpeed="22"/>
+    <vehicle id="merger" route="ab" depart="0" departLane="1" departPos="50" departSpeed="22"/>"""
+
+
+def test_cut_in_cav_brakes_within_limits_and_does_not_collide(tmp_path):
+    # Lane 1 of edge a ends: the human on it must merge into lane 0, 20 m (front to front)
+    # ahead of the CAV, far inside the CAV's planned gap (T_H v + d_r = 1.4 * 22 + 2 = 33 m).
+    path = _workflow(tmp_path, CUT_IN, study="penetrations = [0.5]")
+    wf = load_workflow(path)
+    # A seed whose CAV lottery makes the follower the CAV and the merger a human (the lottery
+    # is drawn once per vehicle, in file order).
+    seed = next(s for s in range(1, 200)
+                if list(scn.make_demand(wf, scn.Scenario(wf.study.flows_vph[0], 0.5, s, "mpc",
+                                                         wf.cav.max_speed_mps)).is_cav)
+                == [True, False])
+    sc = scn.Scenario(wf.study.flows_vph[0], 0.5, seed, "mpc", wf.cav.max_speed_mps)
+    run = run_scenario(wf, sc)
+    traj = run.trajectory.to_pandas()
+    cav = traj[traj["driver"] == "cav"].sort_values("time_s")
+    human = traj[traj["driver"] == "human"].sort_values("time_s")
+    cav_id, human_id = cav["vehicle_id"].iloc[0], human["vehicle_id"].iloc[0]
+    # The cut-in happened: the human changed to lane 0 on edge a and became the CAV's leader
+    # at a gap shorter than the CAV's planned one.
+    assert ((human["edge_id"] == "a") & (human["lane_index"] == 0)).any()
+    led = cav[cav["leader_id"] == human_id]
+    assert len(led)
+    first = led.iloc[0]
+    params = mpc_settings(wf).anticipative
+    planned_m = params.time_headway_s * first["speed_mps"] + params.distance_ref_m
+    assert first["gap_m"] < planned_m - 10.0
+    # No collision, the CAV never closer than its leader's rear, its braking within u_min.
+    assert run.collisions == 0
+    assert (led["gap_m"] > 0.5).all()
+    settings = mpc_settings(wf)
+    assert cav["accel_mps2"].min() >= settings.accel_min_mps2 - 1e-3
+    # The gap is reopened by firm, not emergency, braking (the human cut in at about the
+    # CAV's speed, so nothing physically demands more): the chance constraint is relaxed.
+    assert cav["accel_mps2"].min() >= -settings.cut_in_decel_mps2 - 0.5
+    assert not cav["qp_status"].str.startswith("fallback").any()
+    assert not (cav["qp_status"] == "safety_override").any()
+    # Positions are distances along the route: continuous through the lane change and the
+    # junction (the energy stage integrates them).
+    for g in (cav, human):
+        assert (np.diff(g["position_m"].to_numpy()) >= -1e-9).all()
+        assert g["position_m"].max() > 400.0
+    assert cav_id != human_id
+
+
+def _cli(args, cwd=ROOT, timeout=900):
+    return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_pipeline_runs_on_a_network_written_by_the_test(tmp_path):
+    body = """    <flow id="f" from="a" to="b" begin="0" end="400" period="exp(0.5)"/>
+    <vehicle id="v" depart="1" departLane="1"><route edges="a b"/></vehicle>"""
+    path = _workflow(tmp_path, body, extra='measure_edges = ["a"]',
+                     study="penetrations = [0.0, 1.0]\nflows_vph = [1500]\nduration_s = 60")
+    out = tmp_path / "out"
+    proc = _cli(["run", "study", "-w", str(path), "--out", str(out), "--workers", "2", "-q"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    scen = pd.read_parquet(out / "scenarios.parquet").set_index("penetration")
+    assert set(scen.index) == {0.0, 1.0}
+    assert (scen["collisions"] == 0).all() and (scen["teleports"] == 0).all()
+    # The files hold 0.5 veh/s + 1 vehicle over 400 s = 1809 veh/h; 1500 veh/h thins them.
+    assert scen["supported_flow_vph"].between(800, 2200).all()
+    assert scen["mean_travel_time_s"].notna().all()
+    # Edge a (400 m) at no more than the 25 m/s limit (x 1.09 for the fastest humans).
+    assert (scen["mean_travel_time_s"] > 400 / (25 * 1.1)).all()
+    traj = store.read_dataset(out, "trajectories", columns=["scenario_id", "vehicle_id",
+                                                            "edge_id", "lane_index", "driver"])
+    assert set(traj["edge_id"]) >= {"a", "b"} and set(traj["lane_index"]) == {0, 1}
+    energy = store.read_dataset(out, "energy")
+    vehicles = traj.drop_duplicates(["scenario_id", "vehicle_id"])
+    assert len(energy) == 3 * len(vehicles)  # every vehicle, lane changers included
+    assert (out / "report" / "index.md").exists()
+
+
+BAD = [
+    # (what, route body, [road] extra, expected words in the one-line message)
+    ("missing network", None, "", ["nope.net.xml", "not found"]),
+    ("edge not in net", '<vehicle id="v" depart="0"><route edges="a x"/></vehicle>', "",
+     ["t.rou.xml", "<vehicle id='v'>", "edge 'x'"]),
+    ("route not connected", '<vehicle id="v" depart="0"><route edges="b a"/></vehicle>', "",
+     ["t.rou.xml", "<vehicle id='v'>", "no connection from edge 'b' to edge 'a'"]),
+    ("no path for trip", '<trip id="t" depart="0" from="b" to="a"/>', "",
+     ["t.rou.xml", "<trip id='t'>", "no path"]),
+    ("bad measure edge", '<vehicle id="v" depart="0"><route edges="a b"/></vehicle>',
+     'measure_edges = ["zz"]', ["road.measure_edges", "'zz'", "t.net.xml"]),
+    ("unsupported element", '<person id="p" depart="0"/>', "", ["<person id='p'>", "not supported"]),
+    ("bad xml", "<vehicle id='v' depart='0'>", "", ["t.rou.xml", "not valid XML"]),
+]
+
+
+@pytest.mark.parametrize("what,body,extra,words", BAD, ids=[b[0] for b in BAD])
+def test_bad_road_files_exit_2_with_one_line(tmp_path, what, body, extra, words):
+    path = _workflow(tmp_path, body or '<vehicle id="v" depart="0"><route edges="a b"/></vehicle>',
+                     extra=extra)
+    if body is None:
+        text = path.read_text().replace(str(tmp_path / "t.net.xml"), str(tmp_path / "nope.net.xml"))
+        path.write_text(text)
+    proc = _cli(["run", "traffic", "-w", str(path), "--out", str(tmp_path / "o")], timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").rglob("*.parquet"))
