@@ -31,6 +31,21 @@ TRAJECTORY = pa.schema(
     ]
 )
 
+# A user's network (road.network): one row per vehicle that entered it. Positions are along the
+# vehicle's own route (trajectory position_m); the control volume on that route is
+# [cv_start_m, cv_end_m] (NaN when the route does not cross it). The energy stage evaluates
+# each vehicle on its own control volume.
+VEHICLES = pa.schema(
+    [
+        ("scenario_id", pa.string()),
+        ("vehicle_id", pa.string()),
+        ("route_edges", pa.string()),  # space-separated SUMO edge ids
+        ("route_length_m", pa.float64()),  # front bumper at the route's end
+        ("cv_start_m", pa.float64()),
+        ("cv_end_m", pa.float64()),
+    ]
+)
+
 SCENARIO = pa.schema(
     [
         ("scenario_id", pa.string()),

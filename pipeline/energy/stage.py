@@ -145,6 +145,19 @@ def _read_chunk(task: ChunkTask) -> pa.Table:
     return table.unify_dictionaries().combine_chunks()
 
 
+def _vehicle_control_volumes(task: ChunkTask) -> dict[str, CycleRules] | None:
+    """On a user's network each vehicle has its own control volume on its own route (the
+    traffic stage's ``vehicles`` dataset, schema.VEHICLES); None on the single-lane road."""
+    out_dir = Path(task.out_dir)
+    if not store.has_partition(out_dir, "vehicles", task.scenario_id):
+        return None
+    veh = store.read_partition(out_dir, "vehicles", task.scenario_id)
+    return {r.vehicle_id: dataclasses.replace(task.rules, cv_start_m=r.cv_start_m,
+                                              cv_end_m=r.cv_end_m,
+                                              road_length_m=r.route_length_m)
+            for r in veh.itertuples() if math.isfinite(r.cv_start_m)}
+
+
 def _group_rows(table: pa.Table) -> dict[str, np.ndarray]:
     """Row indices of each vehicle, in time order."""
     if table.num_rows == 0:
@@ -180,6 +193,7 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
     """
     table = _read_chunk(task)
     rows = _group_rows(table)
+    own_cv = _vehicle_control_volumes(task)
     t_all = table.column("time_s").to_numpy()
     x_all = table.column("position_m").to_numpy()
     v_all = table.column("speed_mps").to_numpy()
@@ -196,8 +210,13 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             status = "failed: no trajectory rows"
         else:
             driver = driver_names[driver_codes[idx[0]]]
-            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules)
-            status = outcome.status
+            rules = task.rules if own_cv is None else own_cv.get(vid)
+            if rules is None:
+                outcome, status = None, ("excluded: partial traverse (its route does not cross "
+                                         "the control volume)")
+            else:
+                outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], rules)
+                status = outcome.status
         for powertrain, fmu_path in task.fmu_paths:
             res, row_status = _empty_result(), status
             if outcome is not None and outcome.ok:

@@ -11,12 +11,10 @@
   volume and within the window.
 
 On a user's network (``road.network``) positions are distances along each vehicle's own route,
-and the control volume is either ``road.measure_edges`` or, by default, each route minus
-``boundary_m`` at both ends ([boundary_m, route length - boundary_m] per vehicle, crossings
-interpolated as on the road). With ``measure_edges`` a vehicle enters the control volume at its
-first sample on a measured edge and leaves it at its first sample after its last one (or at its
-arrival): both are "first sample after the crossing", so the 0.1 s quantisation biases entry and
-exit alike and cancels in the travel time on average. Lane changes are counted where a vehicle's
+and the control volume is each vehicle's own interval ``[cv_start_m, cv_end_m]`` on its route
+(``schema.VEHICLES``, computed exactly from SUMO's driving distances at insertion): from the
+start of its first edge in ``road.measure_edges`` to the end of its last one, or by default its
+route minus ``boundary_m`` at both ends. Crossings are interpolated as on the road. Lane changes are counted where a vehicle's
 lane index changes within one edge, per vehicle-km driven, both inside the window and the
 control volume.
 """
@@ -100,46 +98,38 @@ def _by_vehicle(traj: pd.DataFrame, cols: list[str]) -> dict[str, np.ndarray]:
     return out
 
 
-def network_cv_mask(traj: pd.DataFrame, wf, route_length_m: dict[str, float]) -> np.ndarray:
-    """Rows inside the control volume of a user's network (see module docstring)."""
-    if wf.road.measure_edges:
-        return traj["edge_id"].isin(wf.road.measure_edges).to_numpy()
-    b = wf.road.boundary_m
+def _cv_bounds(traj: pd.DataFrame, control_volume_m: dict) -> tuple[np.ndarray, np.ndarray]:
+    cv = pd.DataFrame.from_dict(control_volume_m, orient="index",
+                                columns=["route", "cv_start_m", "cv_end_m"])
+    vid = traj["vehicle_id"]
+    return (vid.map(cv["cv_start_m"]).to_numpy(float), vid.map(cv["cv_end_m"]).to_numpy(float))
+
+
+def network_cv_mask(traj: pd.DataFrame, control_volume_m: dict) -> np.ndarray:
+    """Rows inside each vehicle's control volume on a user's network (schema.VEHICLES)."""
+    lo, hi = _cv_bounds(traj, control_volume_m)
     x = traj["position_m"].to_numpy()
-    x_end = traj["vehicle_id"].map(route_length_m).to_numpy(float)
-    return (x >= b) & (x <= x_end - b)
+    return (x >= lo) & (x <= hi)
 
 
-def network_travel_times(traj: pd.DataFrame, wf, route_length_m: dict[str, float],
-                         arrive_s: dict[str, float], t0_s: float, t1_s: float) -> pd.Series:
-    """Control-volume travel time (s) of every vehicle that crossed it within [t0, t1]."""
-    if not wf.road.measure_edges:
-        d = _by_vehicle(traj, ["time_s", "position_m"])
-        t, x, vid, same = d["time_s"], d["position_m"], d["vehicle_id"], d["same"]
-        x_end = pd.Series(vid).map(route_length_m).to_numpy(float)
-        res = {}
-        for name, thr in (("t_in", np.full(len(x), wf.road.boundary_m)),
-                          ("t_out", x_end - wf.road.boundary_m)):
-            cross = same & (x[:-1] < thr[:-1]) & (x[1:] >= thr[:-1])
-            i = np.flatnonzero(cross)
-            frac = (thr[i] - x[i]) / np.maximum(x[i + 1] - x[i], 1e-9)
-            res[name] = pd.Series(t[i] + frac * (t[i + 1] - t[i]), index=vid[i])
-        both = pd.concat(res, axis=1, join="inner")
-    else:
-        d = _by_vehicle(traj, ["time_s", "edge_id"])
-        t, vid, same = d["time_s"], d["vehicle_id"], d["same"]
-        cv = pd.Series(d["edge_id"]).isin(wf.road.measure_edges).to_numpy()
-        idx = np.flatnonzero(cv)
-        if not len(idx):
-            return pd.Series(dtype=float, name="travel_time_s")
-        g = pd.DataFrame({"vid": vid[idx], "i": idx}).groupby("vid", sort=False)["i"]
-        first, last = g.min(), g.max()
-        nxt = last.to_numpy() + 1
-        has_next = nxt < len(t)
-        has_next[has_next] &= vid[nxt[has_next]] == last.index.to_numpy()[has_next]
-        arr = last.index.map(lambda v: arrive_s.get(v, np.nan)).to_numpy(float)
-        t_out = np.where(has_next, t[np.minimum(nxt, len(t) - 1)], arr)
-        both = pd.DataFrame({"t_in": t[first.to_numpy()], "t_out": t_out}, index=first.index)
+def network_travel_times(traj: pd.DataFrame, control_volume_m: dict, t0_s: float,
+                         t1_s: float) -> pd.Series:
+    """Control-volume travel time (s) of every vehicle that crossed its own control volume
+    within [t0, t1], crossings interpolated between steps as on the road."""
+    d = _by_vehicle(traj, ["time_s", "position_m"])
+    t, x, vid, same = d["time_s"], d["position_m"], d["vehicle_id"], d["same"]
+    lo, hi = _cv_bounds(pd.DataFrame({"vehicle_id": vid}), control_volume_m)
+    res = {}
+    for name, thr in (("t_in", lo), ("t_out", hi)):
+        cross = same & (x[:-1] < thr[:-1]) & (x[1:] >= thr[:-1])
+        i = np.flatnonzero(cross)
+        frac = (thr[i] - x[i]) / np.maximum(x[i + 1] - x[i], 1e-9)
+        res[name] = pd.Series(t[i] + frac * (t[i + 1] - t[i]), index=vid[i])
+    # A control volume that starts where the route does is entered at insertion.
+    first = np.flatnonzero(np.r_[True, ~same])
+    at_start = first[x[first] >= lo[first]]
+    res["t_in"] = pd.concat([res["t_in"], pd.Series(t[at_start], index=vid[at_start])])
+    both = pd.concat(res, axis=1, join="inner")
     ok = (both["t_in"] >= t0_s) & (both["t_out"] <= t1_s)
     return (both["t_out"] - both["t_in"])[ok].rename("travel_time_s")
 
@@ -172,8 +162,8 @@ def scenario_row(run, traj: pd.DataFrame, wf) -> dict:
     demanded = int(((sched >= t0) & (sched < t1)).sum())
     tm = traj["time_s"].to_numpy()
     if wf.road.network:
-        tt = network_travel_times(traj, wf, run.route_length_m, run.arrive_time_s, t0, t1)
-        m = network_cv_mask(traj, wf, run.route_length_m) & (tm >= t0) & (tm <= t1)
+        tt = network_travel_times(traj, run.control_volume_m, t0, t1)
+        m = network_cv_mask(traj, run.control_volume_m) & (tm >= t0) & (tm <= t1)
         n_lc, lc_rate = lane_change_rate(traj, m)
         teleports = run.teleports
     else:

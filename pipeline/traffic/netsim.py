@@ -55,6 +55,8 @@ class NetworkRunResult(RunResult):
     """A run on a user's network: the road's facts plus what only a network has."""
 
     route_length_m: dict[str, float] = field(default_factory=dict)
+    # vehicle -> (route edges, cv_start_m, cv_end_m) on its own route (schema.VEHICLES)
+    control_volume_m: dict[str, tuple[str, float, float]] = field(default_factory=dict)
     teleports: int = 0
     lane_changes: int = 0
 
@@ -107,6 +109,7 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
     lane_changed_at: dict[str, float] = {}
     lane_end_cache: dict[tuple[str, str], float] = {}  # (route, lane) -> lane end from lane start
     lane_speed: dict[str, float] = {}
+    cv: dict[str, tuple[str, float, float]] = {}
     cols = _Columns()
     collisions: set[tuple[str, str, float]] = set()
     interventions = teleports = lane_changes = 0
@@ -144,6 +147,8 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
                 route_len[vid] = veh.getLanePosition(vid) + veh.getDrivingDistance(
                     vid, route[-1], last_edge_len[route[-1]])
                 min_gap[vid] = veh.getMinGap(vid)
+                cv[vid] = (" ".join(route),) + _control_volume(
+                    veh, vid, route, route_len[vid], wf, last_edge_len)
                 if switch_type and is_cav[vid]:
                     veh.setType(vid, scn.CAV_OWN_TYPE)
             for vid in traci.simulation.getArrivedIDList():
@@ -268,4 +273,20 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
         end_s=t, collisions=len({(a, b) for a, b, _ in collisions}),
         sumo_interventions=interventions, wall_time_s=time.perf_counter() - t_wall,
         steps=steps, controller_time_s=ctrl_time, route_length_m=route_len,
-        teleports=teleports, lane_changes=lane_changes)
+        control_volume_m=cv, teleports=teleports, lane_changes=lane_changes)
+
+
+def _control_volume(veh, vid: str, route: tuple[str, ...], route_len_m: float, wf: Workflow,
+                    edge_len: dict[str, float]) -> tuple[float, float]:
+    """The control volume on this vehicle's route, in its position_m coordinates, exactly (SUMO's
+    driving distance, internal junction lanes included): each route minus boundary_m at both
+    ends, or from the start of its first measured edge to the end of its last one."""
+    if not wf.road.measure_edges:
+        return wf.road.boundary_m, route_len_m - wf.road.boundary_m
+    on = [k for k, e in enumerate(route) if e in wf.road.measure_edges]
+    if not on:
+        return float("nan"), float("nan")
+    x_now = veh.getLanePosition(vid)
+    first, last = route[on[0]], route[on[-1]]
+    start = 0.0 if on[0] == 0 else x_now + veh.getDrivingDistance(vid, first, 0.0)
+    return start, x_now + veh.getDrivingDistance(vid, last, edge_len[last])

@@ -23,7 +23,7 @@ from pipeline import store
 from pipeline.config import Workflow
 from pipeline.errors import CorruptPartitionError, PipelineError, StaleError
 from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, git_describe
-from pipeline.schema import SCENARIO
+from pipeline.schema import SCENARIO, VEHICLES
 from pipeline.traffic import metrics
 from pipeline.traffic.scenario import Scenario, scenarios_of
 
@@ -54,6 +54,16 @@ def is_done(out_dir: Path, scenario_id: str) -> bool:
             and store.has_partition(out_dir, "trajectories", scenario_id))
 
 
+def vehicles_table(scenario_id: str, run) -> pa.Table:
+    """Per-vehicle route facts of a network run (schema.VEHICLES)."""
+    ids = list(run.control_volume_m)
+    cv = [run.control_volume_m[v] for v in ids]
+    return pa.Table.from_pydict({
+        "scenario_id": [scenario_id] * len(ids), "vehicle_id": ids,
+        "route_edges": [c[0] for c in cv], "route_length_m": [run.route_length_m[v] for v in ids],
+        "cv_start_m": [c[1] for c in cv], "cv_end_m": [c[2] for c in cv]}, schema=VEHICLES)
+
+
 def run_one(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
     """Run one scenario and write its trajectory partition, then its scenario row."""
     from pipeline.traffic.sim import run_scenario
@@ -62,6 +72,9 @@ def run_one(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
     run = run_scenario(wf, sc)
     traj = run.trajectory
     store.write_partition(out_dir, "trajectories", sc.scenario_id, traj, fp)
+    if getattr(run, "control_volume_m", None) is not None:  # a user's network
+        store.write_partition(out_dir, "vehicles", sc.scenario_id,
+                              vehicles_table(sc.scenario_id, run), fp)
     row = metrics.scenario_row(run, traj.select(
         ["vehicle_id", "time_s", "position_m", "speed_mps", "driver", "controller", "qp_status",
          "edge_id", "lane_index"]).to_pandas(), wf)

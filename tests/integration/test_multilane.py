@@ -25,13 +25,14 @@ def _workflow(tmp_path: Path, route_body: str, extra: str = "", study: str = "")
     wf.write_text(f"""[study]
 name = "t"
 out = "{tmp_path / 'out'}"
-duration_s = 20
-{study}
+{study or "duration_s = 20"}
 [road]
 network = "{net}"
 routes = ["{rou}"]
 boundary_m = 50
 {extra}
+[energy]
+min_duration_s = 10  # edge a (400 m) takes about 16 s
 """)
     return wf
 
@@ -44,7 +45,7 @@ CUT_IN = """    <route id="ab" edges="a b"/>
 def test_cut_in_cav_brakes_within_limits_and_does_not_collide(tmp_path):
     # Lane 1 of edge a ends: the human on it must merge into lane 0, 20 m (front to front)
     # ahead of the CAV, far inside the CAV's planned gap (T_H v + d_r = 1.4 * 22 + 2 = 33 m).
-    path = _workflow(tmp_path, CUT_IN, study="penetrations = [0.5]")
+    path = _workflow(tmp_path, CUT_IN, study="penetrations = [0.5]\nduration_s = 20")
     wf = load_workflow(path)
     # A seed whose CAV lottery makes the follower the CAV and the merger a human (the lottery
     # is drawn once per vehicle, in file order).
