@@ -269,6 +269,37 @@ def _attempt(index: _Index, title: str, fn) -> None:
         index.add(f"### {title}\n\n**Not drawn**: `{last}`\n")
 
 
+def _network_section(idx: _Index, out_dir: Path, rep: Path, scen: pd.DataFrame, ctrls, picks,
+                     road: dict) -> None:
+    """A user's network (``road.network``): measures table and time-space per lane (the
+    single-lane road's position-based figures do not apply to routes with different origins)."""
+    from pipeline.report import lanes
+
+    tab = lanes.network_table(scen)
+    idx.table("network_measures", "Network measures",
+              write_table(tab, tab, rep, "network_measures"),
+              "Per scenario: supported flow, control-volume travel time, lane changes per "
+              "vehicle-km, SUMO teleports, collisions and the share of CAV steps on an MPC "
+              "fallback (pipeline/traffic/metrics.py).")
+    rows = scen.set_index("scenario_id")
+    for ctrl in ctrls:
+        for title, ids in picks(ctrl, False):
+            sid = ids[0]
+
+            def fig(sid=sid, title=title):
+                t0 = float(rows.at[sid, "warmup_end_s"])
+                p = lanes.lane_time_space_figure(
+                    out_dir, sid, title, rep / f"lanes_time_space_{sid}.png", t0,
+                    t0 + float(rows.at[sid, "duration_s"]), float(road["cell_length_m"]),
+                    float(road["cell_time_s"]))
+                idx.figure(p, f"Time-space per lane: {title}",
+                           "Cell density (veh/km) per lane, counted from the left, over time "
+                           "and position along the most travelled route; dark bands sloping "
+                           "down are waves travelling upstream (pipeline/report/lanes.py).")
+
+            _attempt(idx, f"Time-space per lane: {title}", fig)
+
+
 def write_report(out_dir: Path) -> Path:
     """Write ``out_dir/report/`` (figures, tables, ``index.md``); returns the index path."""
     out_dir = Path(out_dir)
@@ -440,7 +471,9 @@ def write_report(out_dir: Path) -> Path:
                 out.append((f"{100 * p:g} % CAVs, {top_flow:g} veh/h, {who}", ids))
         return out
 
-    if traffic_ok:
+    if traffic_ok and road.get("network"):
+        _network_section(idx, out_dir, rep, scen, ctrls, picks, road)
+    elif traffic_ok:
         length_m = float(road["length_m"])
         x_in, x_out = float(road["boundary_m"]), length_m - float(road["boundary_m"])
         veh_len = float(cfg.get("vehicle", {}).get("length_m", 4.6))
