@@ -25,7 +25,12 @@ change; this one generalises it. Differences, and why:
   MPC absorbs a too-short gap (slacks, not emergency braking) is the controller's business.
 * **Connected mode** only behind a CAV leader on the same lane (getLeader's lane, or the next
   edge of the route) whose plan was made after it last changed lane: a plan made on another
-  lane was made for another leader.
+  lane was made for another leader. Plans older than ``max_plan_age_s`` are never used, so the
+  loop withholds the leader's V2V link for ``max_plan_age_s`` after its lane change.
+* **Backend**: the MPC fleet interface of ``pipeline.control.mpc.fleet``, with the PV's
+  identity per step (``leader_key``) so that the controller's leader-change rules apply. Those
+  rules exist in the Python backend only, so network runs use it (the compiled backend is
+  refused for ``road.network`` at load, see ``pipeline.config``).
 """
 
 from __future__ import annotations
@@ -39,15 +44,16 @@ from typing import Callable
 import numpy as np
 
 from pipeline.config import Workflow
-from pipeline.control.base import ControlOutput, Controller, LeaderInfo, VehicleState
 from pipeline.traffic import scenario as scn
-from pipeline.traffic.sim import INTERVENTION_TOL_MPS2, RunResult, _Columns, _make_controllers
+from pipeline.traffic.recorder import Recorder
+from pipeline.traffic.sim import INTERVENTION_TOL_MPS2, V2V_ARRIVAL_P, V2V_COPIES, RunResult
 
 # A CAV whose lane ends before its route needs it to have changed lane brakes for the lane end
 # from the distance at which this deceleration stops it (2-3 m/s^2 is firm but comfortable
 # braking; ISO 15622 ACC systems may brake at up to 3.5 m/s^2 on their own).
 LANE_END_DECEL_MPS2 = 3.0
 LANE_END_MARGIN_M = 20.0
+LANE_END_KEY = -2  # the PV key of the lane-end obstacle (vehicle indices are >= 0)
 
 
 @dataclass
@@ -61,7 +67,7 @@ class NetworkRunResult(RunResult):
     lane_changes: int = 0
 
 
-def lookahead_m(wf: Workflow, settings, v_max_mps: float) -> float:
+def lookahead_m(settings, v_max_mps: float) -> float:
     """How far ahead a leader still matters to the MPC: its longest horizon at the top speed,
     plus the distance reference (beyond that its prediction cannot reach the leader)."""
     stages = max(settings.anticipative.horizon_stages, settings.connected.horizon_stages)
@@ -69,7 +75,7 @@ def lookahead_m(wf: Workflow, settings, v_max_mps: float) -> float:
 
 
 def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
-                         controller_factory: Callable[[str], Controller] | None = None,
+                         fleet=None,
                          progress: Callable[[float], None] | None = None) -> NetworkRunResult:
     """Run one scenario on ``wf.road.network`` (via libsumo); see the module docstring."""
     import libsumo as traci  # one simulation per process, never at import time
@@ -78,61 +84,88 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
     t_wall = time.perf_counter()
     rng = np.random.default_rng([sc.seed, int(round(sc.flow_vph)), round(sc.penetration * 1000), 7])
     demand = scn.make_demand(wf, sc)
-    factory, channel = _make_controllers(wf, sc, rng)
-    if controller_factory is not None:
-        factory = controller_factory
+    settings = mpc_settings(wf)
+    note = "given" if fleet is not None else ""
+    if fleet is None and sc.cav_controller == "mpc" and sc.penetration > 0.0:
+        from pipeline.control.mpc.fleet import make_fleet
+
+        fleet, _ = make_fleet(settings, "python")
+        note = "python (road.network: the leader-change rules are in the Python backend)"
     tmp = tempfile.TemporaryDirectory(prefix="pipeline-sumo-") if work_dir is None else None
     wdir = Path(tmp.name if tmp else work_dir)
     wdir.mkdir(parents=True, exist_ok=True)
     routes = wdir / f"{sc.scenario_id}.rou.xml"
     routes.write_text(scn.routes_xml(wf, sc, demand))
     net, _ = scn._files(wf)
-    last_edge_len = {e: info.length_m for e, info in net.edges.items()}
+    edge_len = {e: info.length_m for e, info in net.edges.items()}
 
     dt = wf.road.step_s
-    settings = mpc_settings(wf)
     cav_factor = sc.cav_max_speed_mps / wf.road.speed_limit_mps
     top_speed = max(i.speed_mps for i in net.edges.values()) * max(
         cav_factor, 1.0 + wf.humans.desired_speed_above_mps / wf.road.speed_limit_mps)
-    look_m = lookahead_m(wf, settings, top_speed)
-    is_cav = dict(zip(demand.vehicle_id, demand.is_cav))
-    driver_of = {v: ("cav" if c else "human") for v, c in is_cav.items()}
-    cav_ctrl_name = sc.cav_controller
-    controllers: dict[str, Controller] = {}
-    commanded: dict[str, float] = {}
+    look_m = lookahead_m(settings, top_speed)
+    names = list(demand.vehicle_id)
+    index_of = {v: i for i, v in enumerate(names)}
+    is_cav = np.asarray(demand.is_cav, dtype=bool)
+    n_all = len(names)
+    slot_of = np.full(n_all, -1, np.int64)
+    commanded = np.full(n_all, np.nan)
+    front0 = np.zeros(n_all)  # front bumper's lane position at insertion
+    min_gap = np.zeros(n_all)
+    last_edge = np.full(n_all, -1, np.int64)
+    last_lane = np.full(n_all, -1, np.int64)
+    lane_changed_at = np.full(n_all, -np.inf)
+    free_slots: list[int] = []
+    next_slot = 0
     depart: dict[str, float] = {}
     arrive: dict[str, float] = {}
-    front0: dict[str, float] = {}  # front bumper's lane position at insertion
     route_len: dict[str, float] = {}
-    min_gap: dict[str, float] = {}
-    last_lane: dict[str, tuple[str, int]] = {}
-    lane_changed_at: dict[str, float] = {}
+    cv: dict[str, tuple[str, float, float]] = {}
+    rec = Recorder(names, is_cav, sc.cav_controller)
+    edge_code: dict[str, int] = {}
+    edge_names: list[str] = []
     lane_end_cache: dict[tuple[str, str], float] = {}  # (route, lane) -> lane end from lane start
     lane_speed: dict[str, float] = {}
-    cv: dict[str, tuple[str, float, float]] = {}
-    cols = _Columns()
     collisions: set[tuple[str, str, float]] = set()
     interventions = teleports = lane_changes = 0
-    ctrl_time = 0.0
+    ctrl_time = cav_time = 0.0
+    cav_steps = fallbacks = 0
+    cav_step_us: list[float] = []
     warmup_end = np.inf
     horizon = scn.demand_horizon_s(wf) + 3600.0
     steps = 0
     switch_type = sc.cav_controller in ("acc", "cacc")
-    veh = traci.vehicle
+    mpc = fleet is not None
+    if mpc:
+        from pipeline.control.mpc.status import QPStatus
 
-    def lane_end(vid: str, lane: str, route_id: str) -> float:
+        is_fallback = np.array([s.is_fallback for s in QPStatus])
+    plan_hold_s = settings.max_plan_age_s
+
+    def code(edge: str) -> int:
+        c = edge_code.get(edge)
+        if c is None:
+            c = edge_code[edge] = len(edge_names)
+            edge_names.append(edge)
+        return c
+
+    traci.start(scn.sumo_args(scn.network_path(wf, wdir), routes, wf, sc))
+    veh = traci.vehicle
+    get_dist, get_spd, get_acc = veh.getDistance, veh.getSpeed, veh.getAcceleration
+    get_leader, set_acc = veh.getLeader, veh.setAcceleration
+
+    def lane_end(vid: str, lane: str) -> float:
         """Where (from the lane's start) the ego must have left ``lane``; inf if it need not."""
-        key = (route_id, lane)
+        key = (veh.getRouteID(vid), lane)
         end = lane_end_cache.get(key)
         if end is None:
             end = np.inf
             for b in veh.getBestLanes(vid):
-                if b[0] == lane and b[3] != 0:  # offset != 0: not a lane the route continues on
+                if b[0] == lane and b[3] != 0:  # offset != 0: the route does not continue here
                     end = float(b[1])
             lane_end_cache[key] = end
         return end
 
-    traci.start(scn.sumo_args(scn.network_path(wf, wdir), routes, wf, sc))
     t = 0.0
     try:
         while True:
@@ -141,23 +174,23 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
             t = round(traci.simulation.getTime(), 6)
             for vid in traci.simulation.getDepartedIDList():
                 depart[vid] = t
-                x0 = veh.getLanePosition(vid) - veh.getDistance(vid)
-                front0[vid] = x0
+                k = index_of[vid]
+                x_lane = veh.getLanePosition(vid)
+                front0[k] = x_lane - veh.getDistance(vid)
                 route = veh.getRoute(vid)
-                route_len[vid] = veh.getLanePosition(vid) + veh.getDrivingDistance(
-                    vid, route[-1], last_edge_len[route[-1]])
-                min_gap[vid] = veh.getMinGap(vid)
-                cv[vid] = (" ".join(route),) + _control_volume(
-                    veh, vid, route, route_len[vid], wf, last_edge_len)
-                if switch_type and is_cav[vid]:
+                route_len[vid] = x_lane + veh.getDrivingDistance(vid, route[-1], edge_len[route[-1]])
+                min_gap[k] = veh.getMinGap(vid)
+                cv[vid] = (" ".join(route),) + _control_volume(veh, vid, route, route_len[vid],
+                                                               wf, edge_len)
+                if switch_type and is_cav[k]:
                     veh.setType(vid, scn.CAV_OWN_TYPE)
             for vid in traci.simulation.getArrivedIDList():
                 arrive[vid] = t
-                controllers.pop(vid, None)
-                commanded.pop(vid, None)
-                last_lane.pop(vid, None)
-                if channel is not None:
-                    channel.forget(vid)
+                k = index_of[vid]
+                if slot_of[k] >= 0:
+                    fleet.stop(int(slot_of[k]))
+                    free_slots.append(int(slot_of[k]))
+                    slot_of[k] = -1
                 if warmup_end == np.inf:
                     warmup_end = t
             for c in traci.simulation.getCollisions():
@@ -170,95 +203,96 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
             n = len(ids)
             if n == 0:
                 continue
+            idx = np.fromiter(map(index_of.__getitem__, ids), np.int64, n)
+            pos = np.fromiter(map(get_dist, ids), float, n) + front0[idx]
+            spd = np.fromiter(map(get_spd, ids), float, n)
+            acc = np.fromiter(map(get_acc, ids), float, n)
             edges = [veh.getRoadID(v) for v in ids]
             lanes = [veh.getLaneID(v) for v in ids]
-            lane_idx = np.fromiter((veh.getLaneIndex(v) for v in ids), np.int8, n)
-            pos = np.fromiter((veh.getDistance(v) + front0[v] for v in ids), float, n)
-            spd = np.fromiter((veh.getSpeed(v) for v in ids), float, n)
-            acc = np.fromiter((veh.getAcceleration(v) for v in ids), float, n)
+            e_code = np.fromiter(map(code, edges), np.int64, n)
+            l_idx = np.fromiter(map(veh.getLaneIndex, ids), np.int64, n)
+            # Lane changes: same edge, other lane (an edge change is not one).
+            changed = (last_edge[idx] == e_code) & (last_lane[idx] != l_idx)
+            lane_changes += int(changed.sum())
+            lane_changed_at[idx[changed]] = t
+            last_edge[idx], last_lane[idx] = e_code, l_idx
+            lead = np.full(n, -1, np.int64)
             gap = np.full(n, np.nan)
-            leaders = [""] * n
+            row = {v: i for i, v in enumerate(ids)}
             for i, v in enumerate(ids):
-                lead = veh.getLeader(v, look_m)
-                if lead and lead[0] and lead[1] + min_gap[v] <= look_m:
-                    leaders[i] = lead[0]
-                    gap[i] = lead[1] + min_gap[v]
-                key = (edges[i], int(lane_idx[i]))
-                prev = last_lane.get(v)
-                if prev is not None and prev != key and prev[0] == key[0]:
-                    lane_changes += 1  # same edge, other lane (an edge change is not one)
-                    lane_changed_at[v] = t
-                last_lane[v] = key
-            if np.any(gap < -1e-6):
-                for i in np.flatnonzero(gap < -1e-6):
-                    collisions.add((ids[i], leaders[i], t))
-            drivers = [driver_of[v] for v in ids]
-            ctrl_names = [cav_ctrl_name if d == "cav" else "w99" for d in drivers]
-            qp_status = [""] * n
-            qp_us = np.zeros(n, np.float32)
-            qp_it = np.zeros(n, np.int32)
-            qp_slack = np.zeros(n, bool)
-            mode = [""] * n
-            intervened = np.zeros(n, bool)
+                ld = get_leader(v, look_m)
+                if ld and ld[0] and ld[1] + min_gap[idx[i]] <= look_m:
+                    j = row.get(ld[0])
+                    if j is not None:
+                        lead[i] = j
+                        gap[i] = ld[1] + min_gap[idx[i]]
+            for i in np.flatnonzero(gap < -1e-6):
+                collisions.add((ids[i], ids[lead[i]], t))
+            step = rec.step(t, idx, pos, spd, acc, gap, lead, e_code, l_idx)
 
-            if factory is not None:
+            if mpc:
                 t_c = time.perf_counter()
-                row = {v: i for i, v in enumerate(ids)}
-                for i, vid in enumerate(ids):
-                    if not is_cav[vid]:
-                        continue
-                    ctrl = controllers.get(vid)
-                    if ctrl is None:
-                        ctrl = controllers[vid] = factory(vid)
-                        veh.setSpeedMode(vid, 0)
-                    elif abs(acc[i] - commanded[vid]) > INTERVENTION_TOL_MPS2:
-                        intervened[i] = True
-                        interventions += 1
-                    leader = None
-                    lid = leaders[i]
-                    if lid:
-                        j = row[lid]
-                        lcav = is_cav[lid] and lid in controllers
-                        same_lane = lanes[j] == lanes[i] or edges[j] != edges[i]
-                        plan = channel.latest(lid, t) if (lcav and channel) else None
-                        if plan is not None and (not same_lane
-                                                 or plan.time_s < lane_changed_at.get(lid, -1.0)):
-                            plan = None
-                        leader = LeaderInfo(
-                            vehicle_id=lid, rear_position_m=pos[i] + gap[i], speed_mps=spd[j],
-                            accel_mps2=acc[j], length_m=wf.vehicle.length_m,
-                            is_cav=lcav and same_lane, plan=plan)
-                    end = lane_end(vid, lanes[i], veh.getRouteID(vid))
-                    if end < np.inf:
-                        to_end = end - veh.getLanePosition(vid)
-                        brake_m = spd[i] ** 2 / (2 * LANE_END_DECEL_MPS2) + LANE_END_MARGIN_M
-                        if to_end <= brake_m and (leader is None or to_end < gap[i]):
-                            leader = LeaderInfo("", pos[i] + to_end, 0.0, 0.0, 0.0, False)
-                    v_des = lane_speed.get(lanes[i])
-                    if v_des is None:
-                        v_des = lane_speed[lanes[i]] = traci.lane.getMaxSpeed(lanes[i]) * cav_factor
-                    out: ControlOutput = ctrl.step(
-                        t, VehicleState(pos[i], spd[i], acc[i]), leader, v_des)
-                    if channel is not None and out.plan is not None:
-                        channel.broadcast(t, out.plan)
-                    a_cmd = float(out.accel_mps2)
-                    if spd[i] + a_cmd * dt < 0.0:
-                        a_cmd = -spd[i] / dt
-                    veh.setAcceleration(vid, a_cmd, dt)
-                    commanded[vid] = a_cmd
-                    qp_status[i] = out.qp_status
-                    qp_us[i] = out.qp_solve_us
-                    qp_it[i] = out.qp_iterations
-                    qp_slack[i] = out.slack_active
-                    mode[i] = out.mode
-                ctrl_time += time.perf_counter() - t_c
-
-            cols.add(vehicle_id=list(ids), time_s=np.full(n, t), position_m=pos,
-                     speed_mps=spd.astype(np.float32), accel_mps2=acc.astype(np.float32),
-                     gap_m=gap.astype(np.float32), leader_id=leaders, driver=drivers,
-                     controller=ctrl_names, qp_status=qp_status, qp_solve_us=qp_us,
-                     qp_iterations=qp_it, qp_slack_active=qp_slack, mpc_mode=mode,
-                     sumo_intervened=intervened, edge_id=edges, lane_index=lane_idx)
+                cav = np.flatnonzero(is_cav[idx])
+                m = len(cav)
+                if m:
+                    cidx = idx[cav]
+                    new = slot_of[cidx] < 0
+                    if new.any():
+                        for k in cidx[new]:
+                            s = free_slots.pop() if free_slots else next_slot
+                            if s == next_slot:
+                                next_slot += 1
+                            slot_of[k] = s
+                            fleet.start(s, names[k])
+                            veh.setSpeedMode(names[k], 0)
+                    prev = commanded[cidx]
+                    had = ~np.isnan(prev)
+                    intervened = had & (np.abs(acc[cav] - np.where(had, prev, 0.0)) > INTERVENTION_TOL_MPS2)
+                    interventions += int(intervened.sum())
+                    lc = lead[cav]
+                    hl = lc >= 0
+                    lc0 = np.where(hl, lc, 0)
+                    rear = np.where(hl, pos[cav] + gap[cav], np.nan)
+                    l_spd, l_acc = spd[lc0].copy(), acc[lc0].copy()
+                    key = np.where(hl, idx[lc0], -1)
+                    # V2V only behind a CAV on the same lane (or on the route's next edge),
+                    # and not within max_plan_age_s of its lane change.
+                    l_slot = np.where(hl, slot_of[idx[lc0]], -1)
+                    other_lane = np.array([lanes[j] != lanes[i] and edges[j] == edges[i]
+                                           for i, j in zip(cav.tolist(), lc0.tolist())], bool)
+                    recent = t - lane_changed_at[idx[lc0]] < plan_hold_s
+                    l_slot[other_lane | recent] = -1
+                    v_des = np.empty(m)
+                    for q, i in enumerate(cav.tolist()):
+                        lane = lanes[i]
+                        vd = lane_speed.get(lane)
+                        if vd is None:
+                            vd = lane_speed[lane] = traci.lane.getMaxSpeed(lane) * cav_factor
+                        v_des[q] = vd
+                        end = lane_end(ids[i], lane)
+                        if end < np.inf:
+                            to_end = end - veh.getLanePosition(ids[i])
+                            brake_m = spd[i] ** 2 / (2 * LANE_END_DECEL_MPS2) + LANE_END_MARGIN_M
+                            if to_end <= brake_m and not (hl[q] and gap[i] <= to_end):
+                                rear[q], l_spd[q], l_acc[q] = pos[i] + to_end, 0.0, 0.0
+                                key[q], l_slot[q] = LANE_END_KEY, -1
+                    arrived = (rng.random((m, V2V_COPIES)) < V2V_ARRIVAL_P).any(axis=1)
+                    t_f = time.perf_counter()
+                    out = fleet.step(t, slot_of[cidx], pos[cav], spd[cav], acc[cav], rear, l_spd,
+                                     l_acc, l_slot, v_des, arrived, leader_key=key)
+                    ctrl_time += time.perf_counter() - t_f
+                    sc_ = spd[cav]
+                    a_cmd = np.where(sc_ + out.accel_mps2 * dt < 0.0, -sc_ / dt, out.accel_mps2)
+                    for k, a in zip(cidx.tolist(), a_cmd.tolist()):
+                        set_acc(names[k], a, dt)
+                    commanded[cidx] = a_cmd
+                    step.set_mpc(cav, out.status, out.solve_us, out.iterations, out.slack_active,
+                                 out.mode, intervened)
+                    cav_steps += m
+                    fallbacks += int(is_fallback[out.status].sum())
+                    dt_c = time.perf_counter() - t_c
+                    cav_time += dt_c
+                    cav_step_us.append(dt_c * 1e6 / m)
             if progress is not None and steps % 600 == 0 and warmup_end < np.inf:
                 progress(min(1.0, (t - warmup_end) / wf.study.duration_s))
     finally:
@@ -266,14 +300,17 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
         if tmp is not None:
             tmp.cleanup()
 
+    rec.edge_names = edge_names or ["road"]
     return NetworkRunResult(
-        scenario=sc, trajectory=cols.table(sc.scenario_id), depart_time_s=depart,
+        scenario=sc, trajectory=rec.table(sc.scenario_id), depart_time_s=depart,
         arrive_time_s=arrive, demand=demand,
         warmup_end_s=float(warmup_end) if warmup_end < np.inf else float("nan"),
         end_s=t, collisions=len({(a, b) for a, b, _ in collisions}),
         sumo_interventions=interventions, wall_time_s=time.perf_counter() - t_wall,
-        steps=steps, controller_time_s=ctrl_time, route_length_m=route_len,
-        control_volume_m=cv, teleports=teleports, lane_changes=lane_changes)
+        steps=steps, controller_time_s=ctrl_time, cav_loop_time_s=cav_time,
+        cav_steps=cav_steps, fallback_steps=fallbacks, mpc_backend=note,
+        cav_step_us=np.asarray(cav_step_us), route_length_m=route_len, control_volume_m=cv,
+        teleports=teleports, lane_changes=lane_changes)
 
 
 def _control_volume(veh, vid: str, route: tuple[str, ...], route_len_m: float, wf: Workflow,

@@ -188,6 +188,10 @@ class MPCSettings:
     osqp: OSQPOptions = field(default_factory=OSQPOptions)
     # Benchmark reference only: set up a brand-new OSQP problem at every step.
     naive_rebuild: bool = False
+    # Which implementation runs the traffic loop's CAVs (pipeline.control.mpc.fleet): "native"
+    # (compiled C, built on first use), "python" (the reference) or "auto" (native if a C
+    # compiler is available). Both give the same commands to 1e-6 m/s^2 (tested).
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         w = "MPCSettings"
@@ -207,6 +211,8 @@ class MPCSettings:
                  f"cut_in_decel_mps2={self.cut_in_decel_mps2} not in [0, -accel_min_mps2]")
         _require(self.leader_brake_mps2 > 0, w, "leader_brake_mps2 must be > 0")
         _require(self.emergency_margin_m >= 0, w, "emergency_margin_m must be >= 0")
+        _require(self.backend in ("auto", "native", "python"), w,
+                 f"backend={self.backend!r} not in auto|native|python")
 
     def mode(self, name: str) -> ModeParameters:
         """The parameter column of METHOD 3.6 for ``name`` ("anticipative" | "connected")."""
