@@ -105,8 +105,13 @@ class PythonFleet:
 
     def step(self, time_s: float, slot, position_m, speed_mps, accel_mps2, leader_rear_m,
              leader_speed_mps, leader_accel_mps2, leader_slot, desired_speed_mps,
-             arrived) -> FleetOutput:
-        """Control every CAV of this step; see the module doc for the arrays."""
+             arrived, leader_key=None) -> FleetOutput:
+        """Control every CAV of this step; see the module doc for the arrays.
+
+        ``leader_key`` (optional, int per CAV): who the PV is (any stable id, e.g. its vehicle
+        index), so the controller sees a leader *change* (cut-in, merge) and applies its
+        leader-change rules (``MPCController._relax_for_new_leader``); the multi-lane loop
+        passes it. Without it every PV is anonymous and those rules never start."""
         # Plans broadcast last step become visible now (one-step delay).
         if self._pending:
             self._delivered.update(self._pending)
@@ -119,7 +124,8 @@ class PythonFleet:
             rear = float(leader_rear_m[i])
             if rear == rear:  # not NaN
                 ls = int(leader_slot[i])
-                leader = LeaderInfo("", rear, float(leader_speed_mps[i]), float(leader_accel_mps2[i]),
+                key = "" if leader_key is None else str(int(leader_key[i]))
+                leader = LeaderInfo(key, rear, float(leader_speed_mps[i]), float(leader_accel_mps2[i]),
                                     0.0, ls >= 0, self._delivered.get(ls) if ls >= 0 else None)
             res = self._ctrl[k].step(time_s, VehicleState(float(position_m[i]), float(speed_mps[i]),
                                                           float(accel_mps2[i])),
