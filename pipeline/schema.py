@@ -26,6 +26,23 @@ TRAJECTORY = pa.schema(
         ("qp_slack_active", pa.bool_()),
         ("mpc_mode", pa.string()),  # "anticipative" | "connected" | "free" | ""
         ("sumo_intervened", pa.bool_()),  # SUMO's realised accel differed from the command
+        ("edge_id", pa.string()),  # SUMO edge (":..." inside a junction); "road" on the default road
+        ("lane_index", pa.int8()),  # 0 = rightmost lane of the edge
+    ]
+)
+
+# A user's network (road.network): one row per vehicle that entered it. Positions are along the
+# vehicle's own route (trajectory position_m); the control volume on that route is
+# [cv_start_m, cv_end_m] (NaN when the route does not cross it). The energy stage evaluates
+# each vehicle on its own control volume.
+VEHICLES = pa.schema(
+    [
+        ("scenario_id", pa.string()),
+        ("vehicle_id", pa.string()),
+        ("route_edges", pa.string()),  # space-separated SUMO edge ids
+        ("route_length_m", pa.float64()),  # front bumper at the route's end
+        ("cv_start_m", pa.float64()),
+        ("cv_end_m", pa.float64()),
     ]
 )
 
@@ -49,6 +66,10 @@ SCENARIO = pa.schema(
         ("wall_time_s", pa.float64()),
         ("n_vehicles", pa.int64()),
         ("n_cav", pa.int64()),
+        ("teleports", pa.int64()),  # SUMO teleports (0 on a healthy run; jams never teleport)
+        ("lane_changes", pa.int64()),  # in the window and control volume
+        ("lane_changes_per_veh_km", pa.float64()),
+        ("cav_fallback_share", pa.float64()),  # CAV steps on any MPC fallback / all CAV steps
     ]
 )
 
@@ -68,6 +89,6 @@ ENERGY = pa.schema(
         ("fuel_soc_corrected_l", pa.float64()),
         ("energy_mj", pa.float64()),  # fuel + electricity, as energy at the tank / battery
         ("max_trace_error_mps", pa.float64()),
-        ("status", pa.string()),  # "ok" or "failed: <reason>"
+        ("status", pa.string()),  # "ok", "excluded: ..." or "failed: ..." (pipeline/energy/status.py)
     ]
 )
