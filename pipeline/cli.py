@@ -116,15 +116,16 @@ def _probe_scheduler(address: str) -> None:
                          f"(`dask scheduler`) or omit --scheduler for a local cluster") from None
 
 
-def _rows_outcome(out: Path) -> int:
-    """ROWS_FAILED when a stored row is failed (energy) or a scenario had collisions."""
+def _rows_outcome(out: Path, stage: str) -> int:
+    """ROWS_FAILED when a scenario had collisions (traffic, study) or a stored energy row is
+    failed (energy, study); each stage answers for its own datasets."""
     import pyarrow.parquet as pq
 
     from pipeline import store
 
     code = ExitCode.OK
     scen = out / "scenarios.parquet"
-    if scen.exists():
+    if stage in ("traffic", "study") and scen.exists():
         n_coll = sum(c or 0 for c in store.read_table(scen, columns=["collisions"])
                      .column("collisions").to_pylist())
         if n_coll:
@@ -132,7 +133,8 @@ def _rows_outcome(out: Path) -> int:
                   f"results are not trustworthy", file=sys.stderr)
             code = ExitCode.ROWS_FAILED
     fleet = out / "fleet.parquet"
-    if fleet.exists() and "n_failed" in pq.read_schema(fleet).names:
+    energy_stage = stage in ("energy", "study")
+    if energy_stage and fleet.exists() and "n_failed" in pq.read_schema(fleet).names:
         n_failed = sum(store.read_table(fleet, columns=["n_failed"]).column("n_failed")
                        .to_pylist())
         if n_failed:
@@ -167,7 +169,7 @@ def _run(args) -> int:
         index = run_study(wf, out, scheduler=args.scheduler, workers=args.workers,
                           progress=progress, rerun_stale=args.rerun_stale)
         print(f"report: {index}")
-    return _rows_outcome(out)
+    return _rows_outcome(out, args.stage)
 
 
 def _plot(args) -> int:

@@ -22,7 +22,8 @@ import pyarrow.parquet as pq
 from pipeline import store
 from pipeline.config import Workflow
 from pipeline.errors import CorruptPartitionError, PipelineError, StaleError
-from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, git_describe
+from pipeline.provenance import (Fingerprint, code_version, config_keys, describe_change,
+                                 git_describe)
 from pipeline.schema import SCENARIO, VEHICLES
 from pipeline.traffic import metrics
 from pipeline.traffic.scenario import Scenario, scenarios_of
@@ -151,7 +152,8 @@ def plan(wf: Workflow, out_dir: Path, grid: list[Scenario],
     ids |= {p.stem for p in (out_dir / "scenarios").glob("*.parquet")}
     by_id = {sc.scenario_id: sc for sc in grid}
     shared = expected_shared(wf)
-    todo, done, stale, stored = [], {}, [], {}  # stale: (id, stored fp, expected fp, scenario to rerun)
+    # stale entries: (id, stored fp, expected fp, the scenario to rerun)
+    todo, done, stale, stored = [], {}, [], {}
     for sid in sorted(ids | set(by_id)):
         found, fps = _stored(out_dir, sid) if sid in ids else (False, [])
         want = fingerprint(wf, by_id[sid]) if sid in by_id else None
