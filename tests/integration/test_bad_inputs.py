@@ -400,7 +400,7 @@ def test_model_error_rows_are_retried(run_dir, capsys):
 
 
 def test_data_failure_rows_are_kept_and_give_rows_failed(run_dir, capsys):
-    _set_first_status(run_dir, "failed: NaN in speed_mps")
+    _set_first_status(run_dir, "failed: NaN in speed_mps (1 of 2400 samples)")
     before = snapshot(run_dir / "energy")
     code, err = run_cli(["run", "energy", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
                         capsys)
