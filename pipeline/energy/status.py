@@ -74,6 +74,9 @@ class Reason(Enum):
                     "partial traverse (entered the control volume after the measured window)")
     STILL_ON_ROAD = (Kind.EXCLUDED, "partial traverse",
                      "partial traverse (still on the road at the end)")
+    # A user's network (road.network): the vehicle's route misses the control volume.
+    OFF_ROUTE = (Kind.EXCLUDED, "partial traverse",
+                 "partial traverse (its route does not cross the control volume)")
     # -- the model and its result (pipeline.energy.stage)
     MODEL_ERROR = (Kind.FAILED, "model error", "{powertrain} model error: {error}")
     MODEL_NON_FINITE = (Kind.FAILED, "model returned non-finite",

@@ -94,6 +94,10 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
     The run lasts until ``duration_s`` after the warm-up end (the first arrival at the exit).
     ``fleet`` replaces the workflow's MPC fleet controller (benchmarks, equivalence tests).
     """
+    if wf.road.network:  # a user's SUMO network: the multi-lane loop (pipeline.traffic.netsim)
+        from pipeline.traffic.netsim import run_network_scenario
+
+        return run_network_scenario(wf, sc, work_dir, fleet, progress)
     import libsumo as traci  # imported here: one simulation per process, never at import time
 
     t_wall = time.perf_counter()
