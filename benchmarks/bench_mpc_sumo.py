@@ -1,43 +1,78 @@
-"""MPC cost inside a real SUMO run (issue 3): 2000 veh/h, 100 % MPC CAVs, 1 h measured.
+"""MPC CAVs inside a real SUMO run (issue 13): 2000 veh/h, 100 % MPC CAVs, 1 h measured.
 
-Prints, per controlled vehicle-step: median and p99 controller time (build + solve, the
-``qp_solve_us`` recorded in the trajectories), mean OSQP iterations, fraction of failed solves
-(any ``fallback_*`` status), and the run's real-time factor; plus the same controller time for
-the naive implementation (a new OSQP problem set up every step), measured in the same run in
-shadow on every ``--shadow-every``-th step of every vehicle with identical inputs, as a ratio.
+Prints for the chosen backend (``--backend native|python``, default native):
 
-Usage: python benchmarks/bench_mpc_sumo.py [--duration 3600] [--flow 2000] [--shadow-every 50]
+* the run: simulated time, CAV vehicle-steps, collisions, SUMO interventions, the share of CAV
+  steps on any fallback, and the statuses;
+* the whole loop per CAV vehicle-step (everything the SUMO loop spends on MPC CAVs in a step,
+  divided by that step's CAVs): median and mean; and the controller alone per vehicle-step
+  (timed inside the backend, ``RunResult.cav_solve_us``);
+* the naive controller (a new OSQP problem set up every step, Python), stepped in shadow on every
+  ``--shadow-every``-th CAV step with the same inputs (anticipative prediction), and the ratio of
+  medians against the compiled controller in the same run;
+* real-time factors on wall time and on this process's CPU time (the machine is shared: CPU
+  time is what one core spent; the shadow's time is subtracted from both).
+
+Usage: python benchmarks/bench_mpc_sumo.py [--duration 3600] [--flow 2000] [--penetration 1]
+       [--backend native] [--shadow-every 200]
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import time
 
 import numpy as np
 
 from pipeline.config import load_workflow, mpc_settings
-from pipeline.control.mpc import make_mpc
+from pipeline.control.base import LeaderInfo, VehicleState
+from pipeline.control.mpc import MPCController
+from pipeline.control.mpc.fleet import make_fleet
+from pipeline.control.mpc.status import QPStatus
 from pipeline.traffic.scenario import Scenario
 from pipeline.traffic.sim import run_scenario
 
 
 class Shadowed:
-    """The production controller, with a naive twin stepped on the same inputs now and then."""
+    """The production fleet, with naive per-vehicle controllers stepped on every ``every``-th
+    simulation step (all CAVs of that step, same inputs); those steps are left out of the
+    per-step loop figure."""
 
-    naive_us: list[float] = []
+    def __init__(self, inner, naive_settings, every: int) -> None:
+        self.inner, self.backend = inner, inner.backend
+        self.naive_settings, self.every = naive_settings, every
+        self.naive: dict[int, MPCController] = {}
+        self.naive_us: list[float] = []
+        self.shadow_wall_s = self.shadow_cpu_s = 0.0
+        self.calls = 0
+        self.shadowed_calls: list[int] = []
 
-    def __init__(self, vid, settings, naive_settings, every):
-        self.ctrl = make_mpc(settings, vid)
-        self.naive = make_mpc(naive_settings, vid)
-        self.every, self.k = every, 0
+    def start(self, slot, vid):
+        self.inner.start(slot, vid)
+        self.naive.pop(slot, None)
 
-    def step(self, time_s, ego, leader, desired_speed_mps):
-        out = self.ctrl.step(time_s, ego, leader, desired_speed_mps)
-        self.k += 1
-        if self.k % self.every == 0:
-            Shadowed.naive_us.append(self.naive.step(time_s, ego, leader,
-                                                     desired_speed_mps).qp_solve_us)
+    def stop(self, slot):
+        self.inner.stop(slot)
+        self.naive.pop(slot, None)
+
+    def step(self, t, slot, pos, spd, acc, rear, lspd, lacc, lslot, vdes, arrived):
+        out = self.inner.step(t, slot, pos, spd, acc, rear, lspd, lacc, lslot, vdes, arrived)
+        self.calls += 1
+        if self.every <= 0 or self.calls % self.every:
+            return out
+        self.shadowed_calls.append(self.calls - 1)
+        w0, c0 = time.perf_counter(), time.process_time()
+        for i in range(len(slot)):
+            k = int(slot[i])
+            ctrl = self.naive.get(k)
+            if ctrl is None:
+                ctrl = self.naive[k] = MPCController(self.naive_settings, str(k))
+            leader = None if np.isnan(rear[i]) else LeaderInfo("", rear[i], lspd[i], lacc[i], 0.0, False)
+            res = ctrl.step(t, VehicleState(pos[i], spd[i], acc[i]), leader, vdes[i])
+            self.naive_us.append(res.qp_solve_us)
+        self.shadow_wall_s += time.perf_counter() - w0
+        self.shadow_cpu_s += time.process_time() - c0
         return out
 
 
@@ -46,33 +81,47 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=3600.0)
     ap.add_argument("--flow", type=float, default=2000.0)
     ap.add_argument("--penetration", type=float, default=1.0)
-    ap.add_argument("--shadow-every", type=int, default=50)
+    ap.add_argument("--backend", default="native", choices=("native", "python"))
+    ap.add_argument("--shadow-every", type=int, default=100, help="simulation steps; 0 = none")
     a = ap.parse_args()
     wf = load_workflow(None, [f"study.duration_s={a.duration}"])
     settings = mpc_settings(wf)
     naive = dataclasses.replace(settings, naive_rebuild=True)
+    fleet, note = make_fleet(settings, a.backend)
+    shadow = Shadowed(fleet, naive, a.shadow_every)
     sc = Scenario(a.flow, a.penetration, 1, "mpc", wf.cav.max_speed_mps)
-    run = run_scenario(wf, sc, controller_factory=lambda v: Shadowed(v, settings, naive,
-                                                                     a.shadow_every))
-    t = run.trajectory.select(["driver", "qp_status", "qp_solve_us", "qp_iterations"]).to_pandas()
+    c0 = time.process_time()
+    run = run_scenario(wf, sc, fleet=shadow)
+    cpu = time.process_time() - c0 - shadow.shadow_cpu_s
+    wall = run.wall_time_s - shadow.shadow_wall_s
+    t = run.trajectory.select(["driver", "qp_status", "qp_iterations"]).to_pandas()
     cav = t[t["driver"] == "cav"]
-    us = cav["qp_solve_us"].to_numpy()
-    failed = cav["qp_status"].str.startswith("fallback").mean()
+    us = run.cav_solve_us
+    naive_us = np.asarray(shadow.naive_us)
     sim_s = run.end_s
-    naive_us = np.asarray(Shadowed.naive_us)
-    # The naive twin's time is inside the run's wall time: subtract it for the real-time factor.
-    wall = run.wall_time_s - naive_us.sum() / 1e6
-    print(f"scenario {sc.scenario_id}: {sim_s:.0f} s simulated, {len(cav)} CAV vehicle-steps, "
-          f"collisions {run.collisions}, SUMO interventions {run.sumo_interventions}")
-    print(f"controller (build + solve) per vehicle-step: median {np.median(us):.1f} us, "
+    keep = np.ones(len(run.cav_step_us), bool)
+    keep[shadow.shadowed_calls] = False
+    loop_us = run.cav_step_us[keep]
+    # The shadow runs inside the CAV part of the loop: subtract it from the per-step figure.
+    cav_loop_s = run.cav_loop_time_s - shadow.shadow_wall_s
+    print(f"scenario {sc.scenario_id}, backend {note}: {sim_s:.0f} s simulated, {run.cav_steps} "
+          f"CAV vehicle-steps, collisions {run.collisions}, SUMO interventions "
+          f"{run.sumo_interventions}, fallback steps {run.fallback_steps} "
+          f"({100 * run.fallback_steps / max(run.cav_steps, 1):.4f} %)")
+    print(f"statuses {cav['qp_status'].value_counts().to_dict()}; mean OSQP iterations "
+          f"{cav['qp_iterations'].mean():.1f}")
+    print(f"whole loop per CAV vehicle-step (shadow excluded): mean "
+          f"{1e6 * cav_loop_s / max(run.cav_steps, 1):.1f} us; per-step median "
+          f"{np.median(loop_us):.1f} us over {keep.sum()} steps (shadowed steps left out)")
+    print(f"controller per vehicle-step (inside the backend): median {np.median(us):.1f} us, "
           f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.0f} us")
-    print(f"mean OSQP iterations {cav['qp_iterations'].mean():.1f}; failed solves "
-          f"{100 * failed:.3f} %; statuses {cav['qp_status'].value_counts().to_dict()}")
     print(f"naive (new OSQP problem every step), {len(naive_us)} shadow steps: median "
-          f"{np.median(naive_us):.1f} us, p99 {np.percentile(naive_us, 99):.1f} us -> "
-          f"production is {np.median(naive_us) / np.median(us):.1f}x faster (median)")
-    print(f"run wall time {wall:.1f} s (without the shadow), real-time factor "
-          f"{sim_s / wall:.1f}x; controller share {run.controller_time_s / run.wall_time_s:.0%}")
+          f"{np.median(naive_us):.1f} us -> compiled controller {np.median(naive_us) / np.median(us):.1f}x "
+          f"faster (medians, same run)")
+    print(f"run (shadow excluded): wall {wall:.1f} s -> real-time factor {sim_s / wall:.1f}x; "
+          f"CPU {cpu:.1f} s -> {sim_s / cpu:.1f}x on one core; fleet call "
+          f"{100 * (run.controller_time_s - shadow.shadow_wall_s) / max(wall, 1e-9):.0f} % of wall")
+    assert set(QPStatus(s) for s in cav["qp_status"].unique())  # every value is a QPStatus
 
 
 if __name__ == "__main__":

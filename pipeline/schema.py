@@ -2,10 +2,30 @@
 
 The traffic stage writes ``trajectories/`` (TRAJECTORY) and ``scenarios.parquet`` (SCENARIO);
 the energy stage reads trajectories and writes ``energy/`` (ENERGY) and ``fleet.parquet``.
+
+Trajectory storage (issue 13: about 24 bytes per row before, about 5 now; measured on a 2000
+veh/h mixed run, see ``benchmarks/bench_storage.py``):
+
+* rows are vehicle-major (each vehicle's rows together, in time order; vehicles in order of
+  appearance), so every column is a smooth series per vehicle;
+* string columns (ids, driver, controller, statuses, modes, and any column added later) are
+  dictionary-encoded; numeric columns are not (a dictionary of floats only costs);
+* float columns use Parquet's BYTE_STREAM_SPLIT encoding, then zstd (``PARQUET_ZSTD_LEVEL``);
+* columns whose last bits carry no information are rounded to a binary fraction
+  (``TRAJECTORY_QUANTUM``) so those bits become zeros that compress away. ``time_s`` and
+  ``speed_mps`` are stored exactly as before (the energy stage's drive cycle is time and
+  speed), ``position_m`` to 2^-12 m (0.24 mm), accelerations to 2^-10 m/s^2, gaps to 2^-8 m;
+* the controller's wall-clock time per step is not stored (it is no property of the scenario,
+  differs on every rerun and cost 0.65 bytes/row); ``RunResult.cav_solve_us`` has it in memory
+  and ``benchmarks/bench_mpc_sumo.py`` prints it.
+
+To add a column: add it to TRAJECTORY (a string column is dictionary-encoded automatically) and,
+if its noise bits carry no information, its quantum to TRAJECTORY_QUANTUM.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import pyarrow as pa
 
 TRAJECTORY = pa.schema(
@@ -21,7 +41,6 @@ TRAJECTORY = pa.schema(
         ("driver", pa.string()),  # "human" | "cav"
         ("controller", pa.string()),  # "w99" | "mpc" | "acc" | "cacc"
         ("qp_status", pa.string()),  # "" for vehicles without an MPC
-        ("qp_solve_us", pa.float32()),
         ("qp_iterations", pa.int32()),
         ("qp_slack_active", pa.bool_()),
         ("mpc_mode", pa.string()),  # "anticipative" | "connected" | "free" | ""
@@ -71,3 +90,32 @@ ENERGY = pa.schema(
         ("status", pa.string()),  # "ok" or "failed: <reason>"
     ]
 )
+
+
+#: Binary-fraction rounding of trajectory columns at storage: value -> round(value * 2^k) / 2^k.
+TRAJECTORY_QUANTUM_BITS = {
+    "position_m": 12,  # 0.24 mm
+    "accel_mps2": 10,  # 0.001 m/s^2
+    "gap_m": 8,  # 3.9 mm
+}
+
+PARQUET_ZSTD_LEVEL = 9  # level 15 saved another 5 % and took twice the write time
+
+
+def quantize(name: str, values: np.ndarray) -> np.ndarray:
+    """``values`` of trajectory column ``name`` as stored (see TRAJECTORY_QUANTUM_BITS)."""
+    bits = TRAJECTORY_QUANTUM_BITS.get(name)
+    if bits is None:
+        return values
+    scale = 2.0 ** bits
+    return (np.round(np.asarray(values, dtype=np.float64) * scale) / scale).astype(values.dtype)
+
+
+def parquet_write_options(schema: pa.Schema) -> dict:
+    """Keyword arguments for ``pyarrow.parquet.write_table`` for a table of this schema:
+    zstd, dictionary encoding for string columns only, byte-stream-split for float columns."""
+    strings = [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)
+               or pa.types.is_dictionary(f.type)]
+    floats = [f.name for f in schema if pa.types.is_floating(f.type)]
+    return dict(compression="zstd", compression_level=PARQUET_ZSTD_LEVEL,
+                use_dictionary=strings or False, use_byte_stream_split=floats or False)

@@ -43,6 +43,7 @@ import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from pipeline import schema as schema_mod
 from pipeline.errors import CorruptPartitionError, InputError, LockedError
 from pipeline.provenance import METADATA_KEY, Fingerprint
 
@@ -81,7 +82,9 @@ def write_table_atomic(table: pa.Table, path: Path,
         table = table.replace_schema_metadata(meta)
     tmp = tmp_path(path)
     try:
-        pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+        # Encodings per column type (pipeline/schema.py: dictionary strings, split floats, zstd).
+        pq.write_table(table, tmp, write_page_checksum=True,
+                       **schema_mod.parquet_write_options(table.schema))
         os.replace(tmp, path)
     finally:
         if tmp.exists():

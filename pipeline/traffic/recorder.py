@@ -12,17 +12,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from pipeline.schema import TRAJECTORY
+from pipeline.schema import TRAJECTORY, quantize
 
 
 class _MPCStep:
     """The MPC columns of one step (allocated only for steps with MPC CAVs)."""
 
-    __slots__ = ("status", "us", "iters", "slack", "mode", "intervened")
+    __slots__ = ("status", "iters", "slack", "mode", "intervened")
 
     def __init__(self, n: int) -> None:
         self.status = np.full(n, -1, np.int8)
-        self.us = np.zeros(n, np.float32)
         self.iters = np.zeros(n, np.int32)
         self.slack = np.zeros(n, np.bool_)
         self.mode = np.full(n, -1, np.int8)
@@ -61,23 +60,34 @@ class Recorder:
         self.mpc.append(None)
         return self
 
-    def set_mpc(self, where: np.ndarray, status, solve_us, iterations, slack, mode,
+    def set_mpc(self, where: np.ndarray, status, iterations, slack, mode,
                 intervened) -> None:
         """MPC diagnostics of the last recorded step, for the vehicles at positions ``where``."""
         m = _MPCStep(self._n)
         m.status[where] = status
-        m.us[where] = solve_us
         m.iters[where] = iterations
         m.slack[where] = slack
         m.mode[where] = mode
         m.intervened[where] = intervened
         self.mpc[-1] = m
 
-    def table(self, scenario_id: str) -> pa.Table:
+    def table(self, scenario_id: str, as_stored: bool = True) -> pa.Table:
+        """The trajectory table as stored: vehicle-major rows, quantized columns (schema.py).
+
+        ``as_stored=False``: rows in recording (time-major) order with raw values, the format
+        before issue 13 (benchmarks compare the two).
+        """
         from pipeline.control.mpc.status import MPCMode, QPStatus
 
-        cat = (lambda b, dt: np.concatenate(b) if b else np.zeros(0, dt))
-        idx = cat(self.idx, np.int32)
+        idx0 = np.concatenate(self.idx) if self.idx else np.zeros(0, np.int32)
+        # Vehicle-major: a stable sort on the vehicle index keeps each vehicle's rows in time
+        # order; vehicle indices follow the demand, i.e. the order of appearance.
+        order = np.argsort(idx0, kind="stable") if as_stored else np.arange(len(idx0))
+
+        def cat(blocks, dtype):
+            return np.concatenate(blocks)[order] if blocks else np.zeros(0, dtype)
+
+        idx = idx0[order]
         n = len(idx)
         names = pa.array(self.names + [""], pa.string())
         lead = cat(self.lead, np.int32)
@@ -89,6 +99,9 @@ class Recorder:
                       for m, i in zip(self.mpc, self.idx)]
             return cat(blocks, dtype)
 
+        def num(name: str, values: np.ndarray) -> pa.Array:
+            return pa.array(quantize(name, values) if as_stored else values)
+
         def strings(codes: np.ndarray, values: list[str]) -> pa.Array:
             # -1 (no value) -> the trailing "" entry
             codes = np.where(codes >= 0, codes, len(values)).astype(np.int32)
@@ -97,16 +110,15 @@ class Recorder:
         cols = {
             "scenario_id": pc.take(pa.array([scenario_id]), pa.array(np.zeros(n, np.int32))),
             "vehicle_id": pc.take(names, pa.array(idx)),
-            "time_s": pa.array(cat(self.time, float)),
-            "position_m": pa.array(cat(self.pos, float)),
-            "speed_mps": pa.array(cat(self.spd, np.float32)),
-            "accel_mps2": pa.array(cat(self.acc, np.float32)),
-            "gap_m": pa.array(cat(self.gap, np.float32)),
+            "time_s": num("time_s", cat(self.time, float)),
+            "position_m": num("position_m", cat(self.pos, float)),
+            "speed_mps": num("speed_mps", cat(self.spd, np.float32)),
+            "accel_mps2": num("accel_mps2", cat(self.acc, np.float32)),
+            "gap_m": num("gap_m", cat(self.gap, np.float32)),
             "leader_id": pc.take(names, pa.array(lead)),
             "driver": pc.take(pa.array(["human", "cav"]), pa.array(cav.astype(np.int8))),
             "controller": pc.take(pa.array(["w99", self.cav_controller]), pa.array(cav.astype(np.int8))),
             "qp_status": strings(mpc_col("status", -1, np.int8), [s.value for s in QPStatus]),
-            "qp_solve_us": pa.array(mpc_col("us", 0, np.float32)),
             "qp_iterations": pa.array(mpc_col("iters", 0, np.int32)),
             "qp_slack_active": pa.array(mpc_col("slack", False, np.bool_)),
             "mpc_mode": strings(mpc_col("mode", -1, np.int8), [m.value for m in MPCMode]),

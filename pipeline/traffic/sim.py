@@ -63,6 +63,8 @@ class RunResult:
     fallback_steps: int = 0  # MPC CAV steps on any fallback (QPStatus.is_fallback)
     mpc_backend: str = ""  # which fleet backend ran, and why (empty without MPC CAVs)
     cav_step_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per step: CAV time / CAVs
+    recorder: Recorder | None = None  # the raw recording (benchmarks: other storage formats)
+    cav_solve_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # controller time per CAV step
 
 
 def _leaders(n: int) -> np.ndarray:
@@ -129,6 +131,7 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
     ctrl_time = cav_time = 0.0
     cav_steps = fallbacks = 0
     cav_step_us: list[float] = []
+    solve_us: list[np.ndarray] = []
     warmup_end = np.inf
     horizon = scn.demand_horizon_s(wf) + 3600.0  # hard stop, in case nobody ever arrives
     steps = 0
@@ -223,8 +226,9 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
                     for k, a in zip(cidx.tolist(), a_cmd.tolist()):
                         set_acc(names[k], a, dt)
                     commanded[cidx] = a_cmd
-                    step.set_mpc(cav, out.status, out.solve_us, out.iterations, out.slack_active,
-                                 out.mode, intervened)
+                    step.set_mpc(cav, out.status, out.iterations, out.slack_active, out.mode,
+                                 intervened)
+                    solve_us.append(out.solve_us.copy())
                     cav_steps += m
                     fallbacks += int(is_fallback[out.status].sum())
                     dt_c = time.perf_counter() - t_c
@@ -245,5 +249,6 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
         sumo_interventions=interventions, wall_time_s=time.perf_counter() - t_wall,
         steps=steps, controller_time_s=ctrl_time, cav_loop_time_s=cav_time,
         cav_steps=cav_steps, fallback_steps=fallbacks, mpc_backend=note,
-        cav_step_us=np.asarray(cav_step_us),
+        cav_step_us=np.asarray(cav_step_us), recorder=rec,
+        cav_solve_us=np.concatenate(solve_us) if solve_us else np.zeros(0, np.float32),
     )
