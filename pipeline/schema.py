@@ -68,6 +68,8 @@ SCENARIO = pa.schema(
         ("wall_time_s", pa.float64()),
         ("n_vehicles", pa.int64()),
         ("n_cav", pa.int64()),
+        ("mpc_backend", pa.string()),  # which MPC implementation ran (and why); "" without MPC
+        ("mpc_fallback_share", pa.float64()),  # share of MPC CAV steps on any fallback
     ]
 )
 

@@ -66,6 +66,8 @@ def run_one(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
         ["vehicle_id", "time_s", "position_m", "speed_mps", "driver"]).to_pandas(), wf)
     row["controller_time_s"] = run.controller_time_s
     row["steps"] = run.steps
+    row["mpc_backend"] = run.mpc_backend  # the run says which MPC backend it used
+    row["mpc_fallback_share"] = run.fallback_steps / run.cav_steps if run.cav_steps else 0.0
     store.write_table_atomic(pa.Table.from_pylist([{k: row[k] for k in SCENARIO.names}],
                                                   schema=SCENARIO),
                              _scenario_row_path(out_dir, sc.scenario_id), fp)

@@ -95,7 +95,8 @@ def build_out_dir(out, controllers=("mpc",), with_energy=True, with_norm=True):
                                      supported_flow_vph=flow - 12.0 * seed - 100 * pen,
                                      mean_travel_time_s=tt, mean_speed_mps=20.0, collisions=0,
                                      sumo_interventions=0, warmup_end_s=0.0, wall_time_s=1.0,
-                                     n_vehicles=N_VEH, n_cav=round(pen * N_VEH)))
+                                     n_vehicles=N_VEH, n_cav=round(pen * N_VEH),
+                                     mpc_backend="", mpc_fallback_share=0.0))
                     energy += energy_rows(s, flow, pen, seed, rng)
                     if pen > 0:
                         bad = flow == 2000.0 and pen == 0.5 and seed == 2
