@@ -28,9 +28,9 @@ def main() -> None:
     wf = load_workflow(a.workflow, [f"study.duration_s={a.duration}"])
     sc = Scenario(a.flow, a.penetration, 1, a.controller, wf.cav.max_speed_mps)
     with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         row = run_one(wf, sc, Path(d))
-        total = time.perf_counter() - t0
+        total, cpu = time.perf_counter() - t0, time.process_time() - c0
     sim_s = row["warmup_end_s"] + a.duration
     print(f"scenario {sc.scenario_id}: simulated {sim_s:.0f} s ({row['steps']} steps), "
           f"{row['n_vehicles']} vehicles, inserted {row['inserted']} in the window "
@@ -38,7 +38,8 @@ def main() -> None:
     print(f"SUMO run incl. recording: {row['wall_time_s']:.2f} s wall, "
           f"real-time factor {sim_s / row['wall_time_s']:.0f}x")
     print(f"whole scenario incl. metrics + Parquet: {total:.2f} s wall, "
-          f"real-time factor {sim_s / total:.0f}x")
+          f"real-time factor {sim_s / total:.0f}x; CPU {cpu:.2f} s -> {sim_s / cpu:.0f}x on one "
+          f"core (the machine is shared: CPU time is the robust figure)")
     if row["controller_time_s"]:
         print(f"controller time: {row['controller_time_s']:.2f} s "
               f"({100 * row['controller_time_s'] / row['wall_time_s']:.0f}% of the run)")
