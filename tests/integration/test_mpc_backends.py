@@ -108,3 +108,17 @@ def test_replay_with_failures_gives_the_same_fallbacks(recording, monkeypatch):
     assert QPStatus.FALLBACK_EMERGENCY_FORCED_FAILURE in statuses
     is_fb = np.array([s.is_fallback for s in QPStatus])[py["status"]]
     assert is_fb.sum() >= len(py["status"]) // 40  # every 37th solve (standstill holds solve none)
+
+
+def test_auto_falls_back_to_python_and_says_why(monkeypatch):
+    from pipeline.control.mpc import MPCSettings
+    from pipeline.control.mpc.fleet import make_fleet
+    from pipeline.control.mpc.native import BuildError
+
+    fleet, note = make_fleet(MPCSettings(), "auto")
+    assert fleet.backend == "native" and note == "native"
+    monkeypatch.setenv("CC", "no-such-compiler")
+    fleet, note = make_fleet(MPCSettings(), "auto")
+    assert fleet.backend == "python" and "no C compiler" in note
+    with pytest.raises(BuildError, match="no C compiler"):
+        make_fleet(MPCSettings(), "native")

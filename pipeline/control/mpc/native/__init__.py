@@ -71,7 +71,10 @@ class NativeFleet:
                              "fixed adaptive_rho_interval and no naive rebuild only")
         self.settings = settings
         self.library = build(settings)
-        self._lib = _load(self.library)
+        try:
+            self._lib = _load(self.library)
+        except OSError as exc:
+            raise BuildError(f"cannot load {self.library}: {exc}") from exc
         self._keep = []  # arrays the C side points into
         modes = []
         for name in ("anticipative", "connected"):

@@ -124,6 +124,13 @@ def _osqp_objects(cc: str) -> list[Path]:
 
 def build(settings) -> Path:
     """The compiled fleet library for ``settings`` (built if not cached). Raises BuildError."""
+    try:
+        return _build(settings)
+    except OSError as exc:  # e.g. a read-only install: set PIPELINE_MPC_BUILD_DIR
+        raise BuildError(f"cannot build in {BUILD_ROOT}: {exc} (set PIPELINE_MPC_BUILD_DIR)") from exc
+
+
+def _build(settings) -> Path:
     cc = _cc()
     src = osqp_sources()
     BUILD_ROOT.mkdir(parents=True, exist_ok=True)
