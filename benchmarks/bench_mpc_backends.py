@@ -11,6 +11,11 @@ Why they drift at all: the commands agree to ~1e-10 m/s^2 (replay test), but a c
 SUMO drivers amplifies any rounding difference (W99 humans and MPC both react to gaps), so the
 two runs are two samples of the same traffic rather than the same sample; the agreement to
 expect is statistical (same collision-free result, same aggregate measures), not row by row.
+Measured (2000 veh/h, 50 %, 600 s, 2-core shared machine): trajectories identical (< 1e-6 m)
+until t = 351.7 s, i.e. 200 s after warm-up; then they drift apart (max 179 m at the end); both
+runs 0 collisions, 0 SUMO interventions, 0 % fallbacks, 312 vehicles arrived, mean speed after
+warm-up 20.565 vs 20.636 m/s (0.3 %). Documented tolerance: identical commands open loop
+(1e-6 m/s^2, tested), closed loop the same collision-free result and aggregates within 1 %.
 
 Usage: python benchmarks/bench_mpc_backends.py [--duration 600] [--flow 2000] [--penetration 0.5]
 """
