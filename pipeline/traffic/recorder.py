@@ -31,8 +31,14 @@ class _MPCStep:
 class Recorder:
     """Append-only column blocks of the trajectory table."""
 
-    def __init__(self, vehicle_ids: list[str], is_cav: np.ndarray, cav_controller: str) -> None:
+    def __init__(self, vehicle_ids: list[str], is_cav: np.ndarray, cav_controller: str,
+                 edge_names: tuple[str, ...] = ("road",)) -> None:
         self.names = list(vehicle_ids)
+        # A user's network records each row's edge (index into edge_names) and lane index; the
+        # single-lane road records neither (every row: edge_names[0], lane 0).
+        self.edge_names = list(edge_names)
+        self.edge: list[np.ndarray] = []
+        self.lane: list[np.ndarray] = []
         self.is_cav = np.asarray(is_cav, dtype=bool)
         self.cav_controller = cav_controller
         self.idx: list[np.ndarray] = []
@@ -46,9 +52,13 @@ class Recorder:
         self._n = 0
 
     def step(self, time_s: float, idx: np.ndarray, pos: np.ndarray, spd: np.ndarray,
-             acc: np.ndarray, gap: np.ndarray, lead: np.ndarray) -> "Recorder":
+             acc: np.ndarray, gap: np.ndarray, lead: np.ndarray, edge: np.ndarray | None = None,
+             lane: np.ndarray | None = None) -> "Recorder":
         """Record one step: ``idx`` vehicle indices, ``lead`` leader positions in the arrays."""
         n = len(idx)
+        if edge is not None:
+            self.edge.append(edge.astype(np.int32))
+            self.lane.append(lane.astype(np.int8))
         self._n = n
         self.idx.append(idx.astype(np.int32))
         self.time.append(np.full(n, time_s))
@@ -123,5 +133,8 @@ class Recorder:
             "qp_slack_active": pa.array(mpc_col("slack", False, np.bool_)),
             "mpc_mode": strings(mpc_col("mode", -1, np.int8), [m.value for m in MPCMode]),
             "sumo_intervened": pa.array(mpc_col("intervened", False, np.bool_)),
+            "edge_id": pc.take(pa.array(self.edge_names, pa.string()),
+                               pa.array(cat(self.edge, np.int32) if self.edge else np.zeros(n, np.int32))),
+            "lane_index": pa.array(cat(self.lane, np.int8) if self.lane else np.zeros(n, np.int8)),
         }
         return pa.Table.from_pydict(cols, schema=TRAJECTORY)
