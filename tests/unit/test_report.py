@@ -48,7 +48,8 @@ def trajectory(pen: float, seed: int) -> pd.DataFrame:
                              accel_mps2=0.0, gap_m=gap, leader_id="" if i == 0 else f"v{i-1}",
                              driver=driver, controller="mpc" if driver == "cav" else "w99",
                              qp_status="", qp_solve_us=0.0, qp_iterations=0,
-                             qp_slack_active=False, mpc_mode="", sumo_intervened=False))
+                             qp_slack_active=False, mpc_mode="", sumo_intervened=False,
+                             edge_id="road", lane_index=0))
     return pd.DataFrame(rows)
 
 
