@@ -48,7 +48,8 @@ def trajectory(pen: float, seed: int) -> pd.DataFrame:
                              accel_mps2=0.0, gap_m=gap, leader_id="" if i == 0 else f"v{i-1}",
                              driver=driver, controller="mpc" if driver == "cav" else "w99",
                              qp_status="", qp_solve_us=0.0, qp_iterations=0,
-                             qp_slack_active=False, mpc_mode="", sumo_intervened=False))
+                             qp_slack_active=False, mpc_mode="", sumo_intervened=False,
+                             edge_id="road", lane_index=0))
     return pd.DataFrame(rows)
 
 
@@ -98,7 +99,9 @@ def build_out_dir(out, controllers=("mpc",), with_energy=True, with_norm=True):
                                      supported_flow_vph=flow - 12.0 * seed - 100 * pen,
                                      mean_travel_time_s=tt, mean_speed_mps=20.0, collisions=0,
                                      sumo_interventions=0, warmup_end_s=0.0, wall_time_s=1.0,
-                                     n_vehicles=N_VEH, n_cav=round(pen * N_VEH)))
+                                     n_vehicles=N_VEH, n_cav=round(pen * N_VEH),
+                                     teleports=0, lane_changes=0, lane_changes_per_veh_km=0.0,
+                                     cav_fallback_share=0.0, mpc_backend=""))
                     energy += energy_rows(s, flow, pen, seed, rng)
                     if pen > 0:
                         bad = flow == 2000.0 and pen == 0.5 and seed == 2
