@@ -38,6 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     b = fsub.add_parser("build", help="compile vehicle_models/* into fmus/*.fmu and validate")
     b.add_argument("--dest", default="fmus", help="output folder (default: fmus)")
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    b.add_argument("--fmi", choices=("2", "3", "both"), default="both",
+                   help="FMI version(s) to build (default both; FMI 2 builds go to DEST/fmi2)")
     c = fsub.add_parser("capability", help="CV acceleration capability map vs the MPC bounds")
     c.add_argument("--dest", default="fmus/capability", help="output folder")
 
@@ -105,7 +107,8 @@ def _fmus(args) -> int:
     if args.fmu_cmd == "build":
         from pipeline.fmus import build_command
 
-        return build_command(Path(args.dest), args.force)
+        fmi = (2, 3) if args.fmi == "both" else (int(args.fmi),)
+        return build_command(Path(args.dest), args.force, fmi)
     from pipeline.energy.capability import write_capability_map
 
     for p in write_capability_map(Path(args.dest)):

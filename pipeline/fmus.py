@@ -324,20 +324,31 @@ def validate(path: Path) -> list[str]:
     return problems
 
 
-def build_command(dest_dir: Path = Path("fmus"), force: bool = False) -> int:
+def build_command(dest_dir: Path = Path("fmus"), force: bool = False,
+                  fmi: tuple[int, ...] = (3, 2)) -> int:
     """Entry point for ``pipeline fmus build``: build (all if ``force``, else stale ones), validate,
-    print a short table. Returns 0 if all three FMUs built and validated, else 1."""
+    print a short table. ``fmi`` selects the FMI versions (FMI 3 in ``dest_dir``, FMI 2 in
+    ``dest_dir/fmi2``, see :mod:`pipeline.fmus2`). Returns 0 if all built and validated, else 1."""
+    from pipeline import fmus2
+
+    builds: list[tuple[str, str, Path, object]] = []
     try:
-        paths = build_all(dest_dir) if force else ensure_built(dest_dir)
+        if 3 in fmi:
+            paths = build_all(dest_dir) if force else ensure_built(dest_dir)
+            builds += [(name, "3.0", p, validate) for name, p in paths.items()]
+        if 2 in fmi:
+            builds += [(name, "2.0", p, fmus2.validate)
+                       for name, p in fmus2.ensure_built(dest_dir, force).items()]
     except (FmuBuildError, ValueError) as exc:
         print(f"FMU build failed: {exc}", file=sys.stderr)
         return 1
     status = 0
-    print(f"{'model':<6} {'size_kB':>8}  {'validation':<10} fmu")
-    for name, path in paths.items():
-        problems = validate(path)
+    print(f"{'model':<6} {'FMI':<4} {'size_kB':>8}  {'validation':<10} fmu")
+    for name, version, path, check in builds:
+        problems = check(path)
         status |= bool(problems)
-        print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  {'ok' if not problems else 'FAILED':<10} {path}")
+        print(f"{name:<6} {version:<4} {path.stat().st_size / 1024:8.1f}  "
+              f"{'ok' if not problems else 'FAILED':<10} {path}")
         for p in problems:
             print(f"       - {p}")
     return status
