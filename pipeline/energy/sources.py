@@ -1,0 +1,203 @@
+"""Speed traces from elsewhere: SUMO FCD output, CSV / Parquet files, EPA cycle files.
+
+``pipeline run energy --trajectories PATH`` and ``pipeline energy cycle FILE`` accept
+
+* our Parquet dataset (a folder with ``trajectories/scenario_id=*/``, or such a folder itself);
+* SUMO floating-car-data output (``sumo --fcd-output``, XML ``<fcd-export><timestep time=..>
+  <vehicle id=.. speed=.. pos=.. x=.. y=.. lane=../></timestep>``), from any network;
+* CSV or Parquet tables with at least ``time_s`` and ``speed_mps`` (optional ``vehicle_id``,
+  ``scenario_id``, ``position_m``, ``driver``);
+* EPA cycle CSVs (``cycSecs``, ``cycMps``, as in ``tests/data/``).
+
+Checks (one line naming the file, column, vehicle and what was expected; exit code 2): the
+required columns, finite values, speeds >= 0 and below 100 m/s (a trace in km/h or mph read as
+m/s shows up here), time increasing per vehicle.
+
+Resampling rule (:func:`resample`): a trace whose time steps are not all equal to the
+powertrain step ``step_s`` (within 0.1 %) is linearly interpolated in time onto the grid
+``t0, t0 + step_s, ...`` up to its last sample; the interpolated speed is the straight line
+between the two neighbouring samples, so distance (the trapezoidal integral) and mean
+accelerations between original samples are preserved. Gaps longer than ``MAX_GAP_S`` are
+rejected rather than bridged: a straight line over a long gap invents a drive. What was done
+is reported per file (:class:`TraceReport`).
+
+Position: FCD's ``pos`` is the position on the current lane, which restarts on every edge, so
+the distance along the route is integrated from speed (trapezoid) instead; external traces are
+evaluated whole (no control-volume clipping: their road is not ours).
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import InputError
+
+MAX_SPEED_MPS = 100.0  # 360 km/h: above it, the unit is almost certainly not m/s
+MAX_GAP_S = 5.0
+_STEP_REL_TOL = 1e-3
+
+
+class TraceError(InputError):
+    """A trace file is unusable; the message names file, vehicle and column."""
+
+
+@dataclass(frozen=True)
+class Trace:
+    """One vehicle's speed trace, uniformly sampled every ``dt_s`` from ``time_s[0]``."""
+
+    scenario_id: str
+    vehicle_id: str
+    time_s: np.ndarray
+    speed_mps: np.ndarray
+    dt_s: float
+    driver: str = ""
+
+
+@dataclass(frozen=True)
+class TraceReport:
+    """What reading a file found and did, printed by the CLI."""
+
+    path: str
+    kind: str
+    n_vehicles: int
+    n_samples: int
+    step_s_found: str  # e.g. "0.1" or "0.5..2 (irregular)"
+    resampled: int  # vehicles interpolated onto step_s
+    speed_max_mps: float
+
+    def line(self) -> str:
+        what = f"{self.resampled} resampled to the powertrain step" if self.resampled else "no resampling"
+        return (f"{self.path}: {self.kind}, {self.n_vehicles} vehicle(s), {self.n_samples} samples, "
+                f"time step {self.step_s_found} s, max speed {self.speed_max_mps:.1f} m/s, {what}")
+
+
+def resample(time_s: np.ndarray, speed_mps: np.ndarray, step_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Linear interpolation onto ``time_s[0] + k step_s`` up to the last sample (module rule)."""
+    t = np.asarray(time_s, dtype=np.float64)
+    v = np.asarray(speed_mps, dtype=np.float64)
+    n = int(math.floor((t[-1] - t[0]) / step_s + 1e-9)) + 1
+    grid = t[0] + np.arange(n) * step_s
+    return grid, np.interp(grid, t, v)
+
+
+def _check_vehicle(path: str, vid: str, t: np.ndarray, v: np.ndarray) -> None:
+    who = f"{path}: vehicle '{vid}'"
+    if len(t) < 2:
+        raise TraceError(f"{who}: {len(t)} sample(s); a trace needs at least 2")
+    for name, a in (("time_s", t), ("speed_mps", v)):
+        if not np.all(np.isfinite(a)):
+            raise TraceError(f"{who}: column '{name}' has NaN or inf values")
+    if v.min() < 0:
+        raise TraceError(f"{who}: negative speed {v.min():g} m/s in 'speed_mps'")
+    if v.max() > MAX_SPEED_MPS:
+        raise TraceError(f"{who}: speed {v.max():g} in 'speed_mps' is above {MAX_SPEED_MPS:g} "
+                         f"m/s; is the column in km/h or mph? speed_mps must be in m/s")
+    d = np.diff(t)
+    if (d <= 0).any():
+        i = int(np.argmax(d <= 0))
+        raise TraceError(f"{who}: 'time_s' does not increase at t={t[i]:g} s")
+    if d.max() > MAX_GAP_S:
+        i = int(np.argmax(d))
+        raise TraceError(f"{who}: gap of {d[i]:g} s at t={t[i]:g} s (more than {MAX_GAP_S:g} s "
+                         f"is not interpolated)")
+
+
+def _traces_from_frame(df: pd.DataFrame, path: str, kind: str, step_s: float,
+                       default_scenario: str) -> tuple[list[Trace], TraceReport]:
+    missing = [c for c in ("time_s", "speed_mps") if c not in df.columns]
+    if missing:
+        raise TraceError(f"{path}: column '{missing[0]}' is missing; a trace file needs "
+                         f"'time_s' and 'speed_mps' (optional 'vehicle_id', 'scenario_id')")
+    if "vehicle_id" not in df.columns:
+        df = df.assign(vehicle_id="1")
+    if "scenario_id" not in df.columns:
+        df = df.assign(scenario_id=default_scenario)
+    if "driver" not in df.columns:
+        df = df.assign(driver="")
+    df = df.astype({"vehicle_id": str, "scenario_id": str, "driver": str})
+    traces, steps, n_res = [], [], 0
+    for (sid, vid), g in df.groupby(["scenario_id", "vehicle_id"], sort=True):
+        g = g.sort_values("time_s", kind="stable")
+        t = g["time_s"].to_numpy(np.float64)
+        v = g["speed_mps"].to_numpy(np.float64)
+        _check_vehicle(path, vid, t, v)
+        d = np.diff(t)
+        steps.append((float(d.min()), float(d.max())))
+        if np.abs(d - step_s).max() > _STEP_REL_TOL * step_s:
+            t, v = resample(t, v, step_s)
+            n_res += 1
+        traces.append(Trace(sid, vid, t - t[0], v, step_s, str(g["driver"].iloc[0])))
+    if not traces:
+        raise TraceError(f"{path}: no samples")
+    lo = min(s[0] for s in steps)
+    hi = max(s[1] for s in steps)
+    found = f"{lo:g}" if abs(hi - lo) <= _STEP_REL_TOL * lo else f"{lo:g}..{hi:g} (irregular)"
+    rep = TraceReport(path, kind, len(traces), int(len(df)), found, n_res,
+                      float(df["speed_mps"].max()))
+    return traces, rep
+
+
+def read_fcd(path: str | Path) -> pd.DataFrame:
+    """SUMO ``--fcd-output`` XML as a table (time_s, vehicle_id, speed_mps), streamed."""
+    rows_t, rows_id, rows_v = [], [], []
+    t = math.nan
+    try:
+        for event, el in ET.iterparse(str(path), events=("start", "end")):
+            if event == "start" and el.tag == "timestep":
+                t = float(el.get("time"))
+            elif event == "end" and el.tag == "vehicle":
+                if el.get("speed") is None:
+                    raise TraceError(f"{path}: <vehicle id='{el.get('id')}'> at time {t:g} has "
+                                     f"no 'speed' attribute (FCD output expected)")
+                rows_t.append(t)
+                rows_id.append(el.get("id"))
+                rows_v.append(float(el.get("speed")))
+                el.clear()
+            elif event == "end" and el.tag == "timestep":
+                el.clear()
+    except ET.ParseError as exc:
+        raise TraceError(f"{path}: not valid XML: {exc}") from None
+    return pd.DataFrame({"time_s": rows_t, "vehicle_id": rows_id, "speed_mps": rows_v})
+
+
+def _kind(path: Path) -> str:
+    if path.is_dir():
+        return "dataset"
+    suffix = "".join(path.suffixes[-2:]).lower()
+    if suffix.endswith(".xml") or suffix.endswith(".xml.gz"):
+        return "fcd"
+    if suffix.endswith(".parquet"):
+        return "parquet"
+    if suffix.endswith(".csv"):
+        return "csv"
+    raise TraceError(f"{path}: unknown trace format; expected a trajectories folder, SUMO FCD "
+                     f"XML (.xml), .csv or .parquet")
+
+
+def read_traces(path: str | Path, step_s: float) -> tuple[list[Trace], TraceReport]:
+    """Every vehicle's trace in a file (FCD XML, CSV, Parquet, EPA cycle CSV), on ``step_s``."""
+    p = Path(path)
+    if not p.exists():
+        raise TraceError(f"{p}: file not found")
+    kind = _kind(p)
+    if kind == "dataset":
+        raise TraceError(f"{p}: a trajectories dataset folder; use `pipeline run energy "
+                         f"--trajectories` for it")
+    if kind == "fcd":
+        df, label = read_fcd(p), "SUMO FCD XML"
+        if df.empty:
+            raise TraceError(f"{p}: no <vehicle> samples in the FCD file")
+    elif kind == "parquet":
+        df, label = pd.read_parquet(p), "Parquet table"
+    else:
+        df, label = pd.read_csv(p), "CSV table"
+        if {"cycSecs", "cycMps"} <= set(df.columns):
+            df = df.rename(columns={"cycSecs": "time_s", "cycMps": "speed_mps"})
+            label = "EPA cycle CSV"
+    return _traces_from_frame(df, str(p), label, step_s, p.stem)
