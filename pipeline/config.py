@@ -12,6 +12,7 @@ Defaults follow ``METHOD.md``; where it is silent, the field's comment says why 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -116,7 +117,9 @@ class CavConfig:
 
 @dataclass(frozen=True)
 class EnergyConfig:
-    powertrains: list[str] = _f(["cv", "ev", "hev"], choices=("cv", "ev", "hev"))
+    powertrains: list[str] = _f(["cv", "ev", "hev"],
+                                doc="built-in cv, ev, hev or any [powertrains.<name>] table "
+                                    "(pipeline/energy/powertrains.py)")
     ramp_accel_mps2: float = _f(1.5, lo=0.1, hi=5.0,
                                 doc="warm-up ramp 0 -> first speed, excluded from results")
     min_duration_s: float = _f(20.0, lo=1.0, hi=3600.0,
@@ -143,11 +146,15 @@ class Workflow:
     mpc: dict = field(default_factory=dict)  # passed to pipeline.control.mpc.MPCSettings
     energy: EnergyConfig = field(default_factory=EnergyConfig)
     normalisation: NormalisationConfig = field(default_factory=NormalisationConfig)
+    # energy.powertrains resolved to specs (built-ins and [powertrains.*] tables, FMUs checked)
+    powertrains: dict = field(default_factory=dict)
     source: str = "<defaults>"
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d.pop("source")
+        # JSON-native (tuples -> lists), so a manifest read back compares equal.
+        d["powertrains"] = json.loads(json.dumps(d["powertrains"]))
         return d
 
 
@@ -257,7 +264,7 @@ def load_workflow(path: str | Path | None, overrides: list[str] = ()) -> Workflo
         node[keys[-1]] = value
         where = f"{where} (with --set overrides)" if "--set" not in where else where
 
-    allowed = set(_SECTIONS) | {"mpc"}
+    allowed = set(_SECTIONS) | {"mpc", "powertrains"}
     unknown = sorted(set(raw) - allowed)
     if unknown:
         raise ConfigError(f"{where}: unknown section [{unknown[0]}]; "
@@ -267,7 +274,10 @@ def load_workflow(path: str | Path | None, overrides: list[str] = ()) -> Workflo
     mpc = raw.get("mpc", {})
     if not isinstance(mpc, dict):
         raise ConfigError(f"{where}: [mpc] must be a table")
-    wf = Workflow(**sections, mpc=mpc, source=where)
+    from pipeline.energy.powertrains import resolve
+
+    specs = resolve(raw, path, list(sections["energy"].powertrains))
+    wf = Workflow(**sections, mpc=mpc, powertrains=specs, source=where)
     _cross_checks(wf, where)
     return wf
 

@@ -258,8 +258,11 @@ def check_spec(spec: PowertrainSpec) -> FmuInterface:
         if not ok:
             raise PowertrainError(f"{where} key '{full}' = {value!r}: {path.name} declares a "
                                   f"{v.type}")
-    whole = {"cycle_length", "cycle_speed_mps", "cycle_dt_s", "warmup_s"} <= set(by_name) \
-        and version.startswith("3.")
+    from pipeline.energy import fmu_runner
+
+    # Our whole-cycle interface: the structural cycle array plus every output the fast runner reads.
+    whole = version.startswith("3.") and {"cycle_length", "cycle_speed_mps", "cycle_dt_s",
+                                          "warmup_s", *fmu_runner._OUTPUTS} <= set(by_name)
     return FmuInterface(
         fmi_version="3.0" if version.startswith("3.") else "2.0",
         model_identifier=md.coSimulation.modelIdentifier, guid=md.guid or "",

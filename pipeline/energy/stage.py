@@ -86,6 +86,9 @@ class ChunkTask:
     # row groups (trajectories are written in time order), so a task reads about its own
     # share of the partition rather than all of it.
     time_window_s: tuple[float, float] = (-math.inf, math.inf)
+    # Powertrains run step by step by pipeline.energy.generic_fmu (name -> PowertrainSpec);
+    # the others use ``runner`` (our whole-cycle interface).
+    generic: tuple[tuple[str, Any], ...] = ()
 
 
 # ---- worker side -------------------------------------------------------------------------
@@ -110,7 +113,18 @@ def _get_runner(spec: str, fmu_path: str):
     return inst
 
 
-def _drop_runner(spec: str, fmu_path: str) -> None:
+def _get_generic(spec):
+    """The per-process GenericFMU instance of a powertrain spec (same caching rules)."""
+    key = ("generic", spec, os.stat(spec.fmu).st_mtime_ns, threading.get_ident())
+    inst = _RUNNERS.get(key)
+    if inst is None:
+        from pipeline.energy.generic_fmu import GenericFMU
+
+        inst = _RUNNERS[key] = GenericFMU(spec)
+    return inst
+
+
+def _drop_runner(spec, fmu_path: str) -> None:
     """Forget an instance after a model error (without freeing it, see the module docs)."""
     me = threading.get_ident()
     for key in [k for k in _RUNNERS if k[0] == spec and k[1] == fmu_path and k[3] == me]:
@@ -175,6 +189,7 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
         driver_codes = drv.indices.fill_null(len(driver_names) - 1).to_numpy()
 
     cols: dict[str, list] = {name: [] for name in ENERGY.names}
+    generic = dict(task.generic)
     for vid in task.vehicle_ids:
         idx = rows.get(vid)
         if idx is None:
@@ -188,9 +203,11 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             res, row_status = _empty_result(), status
             if outcome is not None and outcome.ok:
                 cyc = outcome.cycle
+                gspec = generic.get(powertrain)
                 try:
-                    out = _get_runner(task.runner, fmu_path).run_cycle(
-                        cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
+                    model = _get_generic(gspec) if gspec is not None \
+                        else _get_runner(task.runner, fmu_path)
+                    out = model.run_cycle(cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
                     res = {k: float(out.get(k, math.nan)) for k in _RESULT_KEYS}
                     bad = [k for k in ("distance_m", "energy_mj") if not math.isfinite(res[k])]
                     if bad:
@@ -198,7 +215,7 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                         res = _empty_result()  # a failed row carries no half-valid numbers
                 except Exception as exc:  # one vehicle's model failure must not stop the run
                     if not isinstance(exc, ValueError):  # a rejected input leaves it usable
-                        _drop_runner(task.runner, fmu_path)
+                        _drop_runner(gspec if gspec is not None else task.runner, fmu_path)
                     row_status = f"failed: {powertrain} model error: {type(exc).__name__}: {exc}"
             dist_m = res["distance_m"]
             per100 = 1e5 / dist_m if dist_m > 0 else math.nan
@@ -264,6 +281,30 @@ def _default_fmu_paths(powertrains: list[str]) -> dict[str, Path]:
     if missing:
         raise FileNotFoundError(f"no FMU built for powertrain(s) {missing}; built: {sorted(built)}")
     return {p: Path(built[p]) for p in powertrains}
+
+
+def _plan_powertrains(wf, powertrains: list[str], fmu_paths: dict[str, Path] | None):
+    """(powertrain, FMU path) pairs in output order, and the specs run step by step.
+
+    Built-in powertrains (and any FMU that declares our whole-cycle interface) use the
+    whole-cycle runner; every other declared FMU runs through ``generic_fmu``.
+    """
+    from pipeline.energy.powertrains import builtin_specs, check_spec
+
+    specs = {**builtin_specs(), **getattr(wf, "powertrains", {})}
+    builtin = [p for p in powertrains if specs[p].builtin and not (fmu_paths and p in fmu_paths)]
+    paths = dict(fmu_paths or {})
+    if builtin:
+        paths.update(_default_fmu_paths(builtin))
+    generic = []
+    for p in powertrains:
+        if p in paths:
+            continue
+        spec = specs[p]
+        paths[p] = Path(spec.fmu)
+        if not check_spec(spec).whole_cycle:
+            generic.append((p, spec))
+    return tuple((p, str(Path(paths[p]).resolve())) for p in powertrains), tuple(generic)
 
 
 def _rules_by_scenario(wf, out_dir: Path, scenario_ids: list[str]) -> dict[str, CycleRules]:
@@ -351,11 +392,10 @@ def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | N
 
     if todo:
         powertrains = list(wf.energy.powertrains)
-        paths = fmu_paths if fmu_paths is not None else _default_fmu_paths(powertrains)
-        fmu_pairs = tuple((p, str(Path(paths[p]).resolve())) for p in powertrains)
+        fmu_pairs, generic = _plan_powertrains(wf, powertrains, fmu_paths)
         rules = _rules_by_scenario(wf, out_dir, todo)
         _run_tasks(out_dir, todo, rules, fmu_pairs, runner, wf.energy.vehicles_per_task,
-                   scheduler, workers, progress)
+                   scheduler, workers, progress, generic)
     fleet = write_fleet(out_dir)
     if progress and not fleet.empty:
         # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here too.
@@ -368,7 +408,8 @@ def run_energy(wf, out_dir: Path, scheduler: str | None = None, workers: int | N
 
 def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRules],
                fmu_pairs: tuple[tuple[str, str], ...], runner: str, per_task: int,
-               scheduler: str | None, workers: int | None, progress: bool) -> None:
+               scheduler: str | None, workers: int | None, progress: bool,
+               generic: tuple[tuple[str, Any], ...] = ()) -> None:
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
@@ -400,7 +441,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
                 _write_scenario(out_dir, sid, [], 0)
             for k, chunk in enumerate(chunks):
                 task = ChunkTask(str(out_dir.resolve()), sid, chunk.vehicle_ids, rules[sid],
-                                 fmu_pairs, runner, chunk.time_window_s)
+                                 fmu_pairs, runner, chunk.time_window_s, generic)
                 fut = client.submit(evaluate_chunk, task, key=f"energy-{run_token}-{sid}-{k}",
                                     retries=3, pure=False)
                 futures[fut] = sid
