@@ -39,11 +39,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import InputError
+from pipeline.config import ConfigError
 
 SPEED_UNITS = {"m/s": 1.0, "km/h": 1.0 / 3.6, "mph": 0.44704}  # value * factor = m/s
 FUEL_UNITS = ("L", "kg", "g")
-ELECTRICITY_UNITS = {"kWh": 1.0, "Wh": 1e-3, "J": 1.0 / 3.6e6}  # value * factor = kWh
+ELECTRICITY_UNITS = {"kWh": 3.6e6, "Wh": 3600.0, "J": 1.0}  # joules per unit
 BUILTIN = ("cv", "ev", "hev")
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -53,8 +53,8 @@ _KEYS = ("fmu", "speed_input", "speed_unit", "accel_input", "fuel_output", "fuel
 _REAL = {"Real", "Float64", "Float32"}
 
 
-class PowertrainError(InputError):
-    """A ``[powertrains.*]`` table or its FMU does not fit; exit code 2."""
+class PowertrainError(ConfigError):
+    """A ``[powertrains.*]`` table or its FMU does not fit (a ConfigError: exit code 2)."""
 
 
 def _cv_fuel_defaults() -> tuple[float, float]:
@@ -99,7 +99,7 @@ class PowertrainSpec:
         return kg / self.fuel_density_kg_per_l
 
     def electricity_to_kwh(self, value: float) -> float:
-        return value * ELECTRICITY_UNITS[self.electricity_unit]
+        return value * ELECTRICITY_UNITS[self.electricity_unit] / 3.6e6
 
 
 def builtin_specs(fmu_dir: Path | None = None) -> dict[str, PowertrainSpec]:
