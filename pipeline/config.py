@@ -39,7 +39,8 @@ def _f(default: Any, lo: float | None = None, hi: float | None = None, choices: 
 @dataclass(frozen=True)
 class StudyConfig:
     name: str = _f("study")
-    out: str = _f("runs/study", doc="output folder, relative to the current directory")
+    out: str = _f("runs/study", doc="output folder, relative to the current directory; "
+                                    "a leading ~ is the home folder")
     flows_vph: list[float] = _f([2000.0], lo=1.0, hi=4000.0, doc="input flow per lane")
     penetrations: list[float] = _f([0.0], lo=0.0, hi=1.0, doc="CAV share of vehicles, 0..1")
     seeds: list[int] = _f([1], lo=0, hi=2**31 - 1)
@@ -143,7 +144,7 @@ class Workflow:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     humans: HumanConfig = field(default_factory=HumanConfig)
     cav: CavConfig = field(default_factory=CavConfig)
-    mpc: dict = field(default_factory=dict)  # passed to pipeline.control.mpc.MPCSettings
+    mpc: dict = field(default_factory=dict)  # raw [mpc]; typed by mpc_settings() at load
     energy: EnergyConfig = field(default_factory=EnergyConfig)
     normalisation: NormalisationConfig = field(default_factory=NormalisationConfig)
     # energy.powertrains resolved to specs (built-ins and [powertrains.*] tables, FMUs checked)
@@ -155,6 +156,8 @@ class Workflow:
         d.pop("source")
         # JSON-native (tuples -> lists), so a manifest read back compares equal.
         d["powertrains"] = json.loads(json.dumps(d["powertrains"]))
+        for spec in d["powertrains"].values():
+            spec.pop("source", None)  # where it was declared: no number depends on it
         return d
 
 
@@ -248,10 +251,18 @@ def load_workflow(path: str | Path | None, overrides: list[str] = ()) -> Workflo
     raw: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
+        if p.is_dir():
+            raise ConfigError(f"{where}: is a folder; --workflow expects a TOML file "
+                              f"(e.g. workflows/smoke.toml)")
         if not p.is_file():
             raise ConfigError(f"{where}: workflow file not found")
         try:
-            raw = tomllib.loads(p.read_text())
+            raw = tomllib.loads(p.read_text(encoding="utf-8"))
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{where}: not a UTF-8 text file (byte {e.start}); a workflow "
+                              f"is a TOML file") from None
+        except OSError as e:
+            raise ConfigError(f"{where}: cannot read the workflow file ({e.strerror})") from None
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{where}: not valid TOML: {e}") from None
     for text in overrides:
@@ -300,46 +311,132 @@ def _cross_checks(wf: Workflow, where: str) -> None:
         raise ConfigError(f"{where}: 'humans.cc1_shift_s' = {h.cc1_shift_s} is below "
                           f"humans.action_step_s = {h.action_step_s}; the shortest desired "
                           f"headway must be at least the reaction interval")
+    _check_unique_ids(wf, where)
     n = wf.normalisation
     if n.speed_min_mps >= n.speed_max_mps:
         raise ConfigError(f"{where}: 'normalisation.speed_min_mps' must be < speed_max_mps")
-    if wf.mpc:
-        mpc_settings(wf)  # raises ConfigError naming the bad [mpc] key
+    if "mpc" in wf.study.cav_controllers or wf.mpc:
+        mpc_settings(wf)  # raises ConfigError naming the bad [mpc] key or combination
+
+
+# Fields of MPCSettings that are physical facts shared with SUMO and the V2V channel: they come
+# from [vehicle] / [road] (one source, see mpc_settings) and may not be set in [mpc].
+_MPC_DERIVED = {
+    "powertrain_slope_1_per_s": "vehicle.accel_m1 / vehicle.accel_m2",
+    "powertrain_intercept_mps2": "vehicle.accel_b1 / vehicle.accel_b2",
+    "control_dt_s": "road.step_s",
+}
+
+
+def _mpc_value(value: Any, typ: Any, where: str, full: str) -> Any:
+    """Type-check one [mpc] value against its dataclass field type (TOML gives int/float/bool/str)."""
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: '{full}' must be true or false, got {value!r}")
+    elif typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: '{full}' must be an integer, got {value!r}")
+    elif typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: '{full}' must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: '{full}' must be finite, got {value!r}")
+    elif typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: '{full}' must be a string, got {value!r}")
+    else:  # pragma: no cover - a new field type needs a rule here
+        raise ConfigError(f"{where}: '{full}' cannot be set from a workflow")
+    return value
+
+
+def _mpc_table(cls: type, raw: dict, where: str, section: str, exclude: set[str]) -> dict:
+    hints = get_type_hints(cls)
+    allowed = {f.name for f in dataclasses.fields(cls)} - exclude
+    out = {}
+    for key, value in raw.items():
+        full = f"{section}.{key}"
+        if key in _MPC_DERIVED and section == "mpc":
+            raise ConfigError(f"{where}: '{full}' is not an MPC setting: it comes from "
+                              f"{_MPC_DERIVED[key]} (one source for SUMO, the MPC and the channel)")
+        if key not in allowed:
+            raise ConfigError(f"{where}: unknown key '{full}'; allowed: {', '.join(sorted(allowed))}")
+        out[key] = _mpc_value(value, hints[key], where, full)
+    return out
+
+
+def _check_unique_ids(wf: Workflow, where: str) -> None:
+    """Scenario ids carry the flow in whole veh/h and the penetration in whole percent (see
+    ``pipeline.traffic.scenario.Scenario.scenario_id``); two grid values that round to the same
+    id would share one partition and one of them would silently vanish, so they are refused."""
+    for key, values, tag in (("study.flows_vph", wf.study.flows_vph,
+                              lambda f: f"{f:04.0f}"),
+                             ("study.penetrations", wf.study.penetrations,
+                              lambda p: f"{round(p * 100):03d}")):
+        seen: dict[str, float] = {}
+        for v in values:
+            t = tag(v)
+            if t in seen:
+                unit = "veh/h" if key.endswith("vph") else "percentage point"
+                raise ConfigError(f"{where}: '{key}' has {seen[t]!r} and {v!r}, which give the "
+                                  f"same scenario id; values must differ by at least 1 {unit} "
+                                  f"after rounding")
+            seen[t] = v
 
 
 def mpc_settings(wf: Workflow):
-    """``MPCSettings`` from the workflow's ``[mpc]`` table.
+    """``MPCSettings`` for this workflow: ``[vehicle]`` / ``[road]`` facts plus the ``[mpc]`` table.
 
-    Top-level keys set ``MPCSettings`` fields; the sub-tables ``[mpc.anticipative]``,
+    The powertrain bounds (METHOD 3.4) come from ``vehicle.accel_*`` and the control period
+    from ``road.step_s``: the same numbers SUMO and the V2V channel use. ``[mpc]`` top-level keys
+    set the other ``MPCSettings`` fields; the sub-tables ``[mpc.anticipative]``,
     ``[mpc.connected]`` and ``[mpc.osqp]`` override single fields of the per-mode parameters
-    (METHOD 3.6) and of the solver options, keeping the defaults for the rest.
+    (METHOD 3.6) and of the solver options. Every value is type-checked (an integer field
+    rejects 2.5, a boolean rejects "false") and range-checked by the dataclasses; a combination
+    the controller does not support (see ``_mpc_cross_checks``) is rejected here, at load.
     """
     from pipeline.control import mpc
 
     base = mpc.MPCSettings()
     where = wf.source
     subs = {"anticipative": base.anticipative, "connected": base.connected, "osqp": base.osqp}
-    top = {f.name for f in dataclasses.fields(mpc.MPCSettings)} - set(subs) - {"naive_rebuild"}
-    kwargs: dict[str, Any] = {}
-    for key, value in wf.mpc.items():
-        if key in subs:
-            if not isinstance(value, dict):
-                raise ConfigError(f"{where}: [mpc.{key}] must be a table")
-            allowed = {f.name for f in dataclasses.fields(type(subs[key]))}
-            bad = sorted(set(value) - allowed)
-            if bad:
-                raise ConfigError(f"{where}: unknown key 'mpc.{key}.{bad[0]}'; allowed: "
-                                  f"{', '.join(sorted(allowed))}")
-            try:
-                kwargs[key] = dataclasses.replace(subs[key], **value)
-            except (TypeError, ValueError) as e:
-                raise ConfigError(f"{where}: [mpc.{key}]: {e}") from None
-        elif key in top:
-            kwargs[key] = tuple(value) if isinstance(value, list) else value
-        else:
-            raise ConfigError(f"{where}: unknown key 'mpc.{key}'; allowed: "
-                              f"{', '.join(sorted(top | set(subs)))}")
+    raw = dict(wf.mpc)
+    nested = {k: raw.pop(k) for k in list(raw) if k in subs}
+    kwargs: dict[str, Any] = _mpc_table(mpc.MPCSettings, raw, where, "mpc",
+                                        set(subs) | {"naive_rebuild"} | set(_MPC_DERIVED))
+    for key, value in nested.items():
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: [mpc.{key}] must be a table")
+        fields = _mpc_table(type(subs[key]), value, where, f"mpc.{key}", set())
+        try:
+            kwargs[key] = dataclasses.replace(subs[key], **fields)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"{where}: [mpc.{key}]: {e}") from None
+    v = wf.vehicle
+    kwargs["powertrain_slope_1_per_s"] = (v.accel_m1, v.accel_m2)
+    kwargs["powertrain_intercept_mps2"] = (v.accel_b1, v.accel_b2)
+    kwargs["control_dt_s"] = wf.road.step_s
     try:
-        return dataclasses.replace(base, **kwargs)
+        settings = dataclasses.replace(base, **kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: [mpc]: {e}") from None
+    _mpc_cross_checks(wf, settings, where)
+    return settings
+
+
+def _mpc_cross_checks(wf: Workflow, s, where: str) -> None:
+    """Combinations of [road] / [vehicle] / [mpc] the controller does not support."""
+    ratio = s.stage_dt_s / wf.road.step_s
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise ConfigError(f"{where}: 'road.step_s' = {wf.road.step_s} must divide the MPC stage "
+                          f"mpc.stage_dt_s = {s.stage_dt_s} (the plan shift and the V2V delay "
+                          f"count whole steps)")
+    if wf.road.step_s > 0.2 + 1e-12:
+        # The kinematic safety check assumes one step of command plus one of lag (2 steps); at
+        # coarser steps that bound was never tested against collisions.
+        raise ConfigError(f"{where}: 'road.step_s' = {wf.road.step_s} is too coarse for the MPC "
+                          f"(its safety check is validated up to 0.2 s); use <= 0.2")
+    if -s.accel_min_mps2 > wf.vehicle.emergency_decel_mps2 + 1e-12:
+        raise ConfigError(f"{where}: 'mpc.accel_min_mps2' = {s.accel_min_mps2} brakes harder than "
+                          f"vehicle.emergency_decel_mps2 = {wf.vehicle.emergency_decel_mps2} "
+                          f"allows in SUMO")
