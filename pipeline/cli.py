@@ -75,6 +75,19 @@ def _parser() -> argparse.ArgumentParser:
         e.add_argument("--scheduler", type=_scheduler,
                        help="address of a dask distributed scheduler, tcp://host:port "
                             "(default: a local cluster)")
+        if name == "energy":
+            e.add_argument("--trajectories", metavar="PATH",
+                           help="speed traces to evaluate: another run's folder, SUMO FCD XML, "
+                                "or CSV/Parquet with time_s, speed_mps (pipeline/energy/sources.py)")
+
+    en = sub.add_parser("energy", help="one-off energy evaluations")
+    esub = en.add_subparsers(dest="energy_cmd", required=True, parser_class=_Parser)
+    ec = esub.add_parser("cycle", help="one trace file (EPA cycle CSV, CSV, Parquet, FCD XML) "
+                                       "through one powertrain")
+    ec.add_argument("file", help="trace file")
+    ec.add_argument("--powertrain", "-p", required=True, help="cv, ev, hev or a declared table")
+    ec.add_argument("--workflow", "-w", help="workflow declaring the powertrain (default: none)")
+    ec.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
     f = sub.add_parser("fmus", help="powertrain FMUs")
     fsub = f.add_subparsers(dest="fmu_cmd", required=True, parser_class=_Parser)
@@ -160,6 +173,9 @@ def _run(args) -> int:
     elif args.stage == "energy":
         from pipeline.energy.stage import run_energy
 
+        if args.trajectories:
+            _import_trajectories(args.trajectories, wf, out)
+
         fleet = run_energy(wf, out, scheduler=args.scheduler, workers=args.workers,
                            progress=progress, rerun_stale=args.rerun_stale)
         print(f"wrote {out}/energy/ and {out}/fleet.parquet ({len(fleet)} rows)")
@@ -170,6 +186,31 @@ def _run(args) -> int:
                           progress=progress, rerun_stale=args.rerun_stale)
         print(f"report: {index}")
     return _rows_outcome(out)
+
+
+def _import_trajectories(path: str, wf: Workflow, out: Path) -> None:
+    """``--trajectories``: bring the traces into ``out`` (checked, reported) before the stage."""
+    from pipeline import store
+    from pipeline.energy import sources
+
+    src = Path(path).expanduser()
+    out = store.resolve_out(out, create=True)
+    with store.output_lock(out):
+        if src.is_dir():
+            n = sources.link_dataset(src, out)
+            print(f"{src}: trajectories dataset, {n} scenario(s)", file=sys.stderr)
+        else:
+            print(sources.import_traces(src, out, wf.road.step_s).line(), file=sys.stderr)
+
+
+def _energy(args) -> int:
+    from pipeline.energy.oneoff import evaluate_file, format_results
+
+    wf = load_workflow(args.workflow, args.overrides)
+    report, results = evaluate_file(Path(args.file), args.powertrain, wf)
+    print(report.line())
+    print(format_results(args.powertrain, results))
+    return ExitCode.OK if all(r.status == "ok" for r in results) else ExitCode.ROWS_FAILED
 
 
 def _plot(args) -> int:
@@ -220,6 +261,8 @@ def main(argv: list[str] | None = None) -> int:
             return _plot(args)
         if args.cmd == "fmus":
             return _fmus(args)
+        if args.cmd == "energy":
+            return _energy(args)
         if args.cmd == "report":
             from pipeline import store
             from pipeline.report.report import write_report

@@ -78,6 +78,9 @@ class CycleRules:
     min_duration_s: float
     warmup_end_s: float = -math.inf  # unknown warm-up: rule 2 is off
     window_end_s: float = math.inf  # unknown window end: rule 3 is off
+    # Traces from elsewhere (pipeline.energy.sources): not on our road, evaluated whole
+    # (no control-volume clipping, no partial-traverse rule); ramp and checks as usual.
+    whole_trace: bool = False
 
     @classmethod
     def from_workflow(cls, wf, warmup_end_s: float | None = None,
@@ -202,6 +205,8 @@ def build_cycle(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarra
     reason = validate_trace(t, x, v, rules.dt_s)
     if reason:
         return _failed(reason)
+    if rules.whole_trace:
+        return _whole_trace_cycle(t, v, rules)
 
     if x[0] > max(rules.cv_start_m, ROAD_END_SLACK_M):
         return _excluded("already inside the control volume when its trace starts")
@@ -237,3 +242,15 @@ def build_cycle(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarra
         entry_time_s=entry_time_s,
     )
     return CycleOutcome(STATUS_OK, cycle)
+
+
+def _whole_trace_cycle(t: np.ndarray, v: np.ndarray, rules: CycleRules) -> CycleOutcome:
+    """The cycle of a whole external trace: the ramp, then every sample."""
+    duration_s = len(v) * rules.dt_s
+    if duration_s < rules.min_duration_s:
+        return _failed(f"too short ({duration_s:.1f} s < {rules.min_duration_s:g} s)")
+    ramp = warmup_ramp(float(v[0]), rules.ramp_accel_mps2, rules.dt_s)
+    speed = np.concatenate([ramp, v])
+    return CycleOutcome(STATUS_OK, DriveCycle(
+        time_s=np.arange(len(speed), dtype=np.float64) * rules.dt_s, speed_mps=speed,
+        dt_s=rules.dt_s, warmup_s=len(ramp) * rules.dt_s, entry_time_s=float(t[0])))

@@ -201,3 +201,89 @@ def read_traces(path: str | Path, step_s: float) -> tuple[list[Trace], TraceRepo
             df = df.rename(columns={"cycSecs": "time_s", "cycMps": "speed_mps"})
             label = "EPA cycle CSV"
     return _traces_from_frame(df, str(p), label, step_s, p.stem)
+
+
+# ---- into an output folder ---------------------------------------------------------------
+
+#: manifest.json field listing the scenarios imported from external traces (evaluated whole).
+MANIFEST_KEY = "external_traces"
+
+
+def _trajectory_table(traces: list[Trace]):
+    import pyarrow as pa
+
+    from pipeline.schema import TRAJECTORY
+
+    cols: dict[str, list] = {n: [] for n in TRAJECTORY.names}
+    for tr in traces:
+        n = len(tr.time_s)
+        # Distance along the route from speed (trapezoid): FCD lane positions restart per edge.
+        pos = np.concatenate([[0.0], np.cumsum(0.5 * (tr.speed_mps[1:] + tr.speed_mps[:-1]) * tr.dt_s)])
+        acc = np.gradient(tr.speed_mps, tr.dt_s) if n > 1 else np.zeros(n)
+        cols["scenario_id"] += [tr.scenario_id] * n
+        cols["vehicle_id"] += [tr.vehicle_id] * n
+        cols["time_s"] += list(tr.time_s)
+        cols["position_m"] += list(pos)
+        cols["speed_mps"] += list(tr.speed_mps)
+        cols["accel_mps2"] += list(acc)
+        cols["driver"] += [tr.driver] * n
+        for k in TRAJECTORY.names:
+            if k not in ("scenario_id", "vehicle_id", "time_s", "position_m", "speed_mps",
+                         "accel_mps2", "driver"):
+                cols[k] += [None] * n
+    return pa.table(cols, schema=TRAJECTORY)
+
+
+def import_traces(path: str | Path, out_dir: Path, step_s: float) -> TraceReport:
+    """Write the traces of an external file into ``out_dir/trajectories/`` (one partition per
+    scenario id) and list them in the manifest, so the energy stage evaluates them whole.
+
+    The caller holds the folder lock. An existing partition of the same scenario id is
+    replaced only if it came from an import too (never our own traffic output)."""
+    from pipeline import store
+
+    traces, rep = read_traces(path, step_s)
+    out_dir = Path(out_dir)
+    known = set(store.read_manifest(out_dir).get(MANIFEST_KEY, []))
+    by_sid: dict[str, list[Trace]] = {}
+    for tr in traces:
+        by_sid.setdefault(tr.scenario_id, []).append(tr)
+    for sid in by_sid:
+        if store.partition_path(out_dir, "trajectories", sid).exists() and sid not in known:
+            raise TraceError(f"{path}: scenario '{sid}' already exists in {out_dir} as traffic "
+                             f"output; choose another --out")
+    for sid, group in sorted(by_sid.items()):
+        store.write_partition(out_dir, "trajectories", sid, _trajectory_table(group))
+    store.update_manifest(out_dir, **{MANIFEST_KEY: sorted(known | set(by_sid))})
+    return rep
+
+
+def link_dataset(src: Path, out_dir: Path) -> int:
+    """Bring another run's trajectories (and scenarios.parquet) into ``out_dir`` (hard links
+    where possible, else copies); returns the number of partitions."""
+    import os
+    import shutil
+
+    from pipeline import store
+
+    src = Path(src)
+    root = src if (src / "trajectories").is_dir() else src.parent
+    if not (root / "trajectories").is_dir():
+        raise TraceError(f"{src}: not a trajectories dataset (expected DIR/trajectories/"
+                         f"scenario_id=*/)")
+    if root.resolve() == Path(out_dir).resolve():
+        return len(store.list_partitions(root, "trajectories"))
+    sids = store.list_partitions(root, "trajectories")
+    files = [store.partition_path(root, "trajectories", s) for s in sids]
+    if (root / "scenarios.parquet").exists():
+        files.append(root / "scenarios.parquet")
+    for f in files:
+        dst = Path(out_dir) / f.relative_to(root)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if dst.exists():
+            continue
+        try:
+            os.link(f, dst)
+        except OSError:
+            shutil.copy2(f, dst)
+    return len(sids)

@@ -326,12 +326,17 @@ def _plan_powertrains(wf, powertrains: list[str], fmu_paths: dict[str, Path] | N
 def _rules_by_scenario(wf, out_dir: Path, scenario_ids: list[str]) -> dict[str, CycleRules]:
     from pipeline.energy.aggregate import read_scenarios
 
+    from pipeline.energy.sources import MANIFEST_KEY
+
     info = read_scenarios(out_dir)
+    external = set(store.read_manifest(out_dir).get(MANIFEST_KEY, []))
     rules = {}
     unknown = []
     for sid in scenario_ids:
         row = info.get(sid)
-        if row is None:
+        if sid in external:  # imported traces: evaluated whole (pipeline.energy.sources)
+            rules[sid] = dataclasses.replace(CycleRules.from_workflow(wf), whole_trace=True)
+        elif row is None:
             unknown.append(sid)
             rules[sid] = CycleRules.from_workflow(wf)
         else:

@@ -1,0 +1,94 @@
+"""``pipeline energy cycle FILE --powertrain NAME``: one trace file through one powertrain.
+
+The file is read by :mod:`pipeline.energy.sources` (EPA cycle CSV, CSV/Parquet with
+``time_s, speed_mps``, SUMO FCD XML; one result per vehicle), checked and resampled to
+``road.step_s``; each trace is preceded by the warm-up ramp of ``energy.ramp_accel_mps2``
+(excluded, METHOD 6) and evaluated whole, with the runner the energy stage would use.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pipeline.energy.cycle import CycleRules, build_cycle
+from pipeline.energy.sources import TraceReport, read_traces
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    vehicle_id: str
+    status: str
+    distance_m: float
+    fuel_l: float
+    electricity_kwh: float
+    fuel_l_per_100km: float
+    electricity_kwh_per_100km: float
+    soc_delta: float
+    max_trace_error_mps: float
+
+
+def make_runner(spec, fmu_path: str):
+    """The runner the energy stage uses for ``spec``: whole-cycle for our interface, else generic."""
+    from pipeline.energy.powertrains import check_spec
+
+    if spec.builtin or check_spec(spec).whole_cycle:
+        from pipeline.energy.fmu_runner import PowertrainFMU
+
+        return PowertrainFMU(fmu_path)
+    from pipeline.energy.generic_fmu import GenericFMU
+
+    return GenericFMU(spec)
+
+
+def evaluate_file(path, powertrain: str, wf) -> tuple[TraceReport, list[CycleResult]]:
+    """Evaluate every trace of ``path`` with the workflow's powertrain ``powertrain``."""
+    import numpy as np
+
+    from pipeline.energy.powertrains import PowertrainError, builtin_specs
+    from pipeline.energy.stage import _plan_powertrains
+
+    specs = {**builtin_specs(), **wf.powertrains}
+    if powertrain not in specs:
+        raise PowertrainError(f"--powertrain {powertrain!r}: not built in ({', '.join(builtin_specs())}) "
+                              f"and not declared in {wf.source}")
+    import dataclasses
+
+    wf1 = dataclasses.replace(wf, powertrains={powertrain: specs[powertrain]},
+                              energy=dataclasses.replace(wf.energy, powertrains=[powertrain]))
+    ((_, fmu_path),), _ = _plan_powertrains(wf1, [powertrain], None)
+    rules = dataclasses.replace(CycleRules.from_workflow(wf), whole_trace=True, min_duration_s=0.0)
+    traces, report = read_traces(path, wf.road.step_s)
+    runner = make_runner(specs[powertrain], fmu_path)
+    out = []
+    try:
+        for tr in traces:
+            outcome = build_cycle(tr.time_s, np.zeros_like(tr.time_s), tr.speed_mps, rules)
+            if not outcome.ok:
+                out.append(CycleResult(tr.vehicle_id, outcome.status, *([math.nan] * 7)))
+                continue
+            c = outcome.cycle
+            r = runner.run_cycle(c.speed_mps, c.dt_s, warmup_s=c.warmup_s)
+            km = r["distance_m"] / 1000.0
+            out.append(CycleResult(
+                tr.vehicle_id, "ok", r["distance_m"], r["fuel_l"], r["electricity_kwh"],
+                100 * r["fuel_soc_corrected_l"] / km if km > 0 else math.nan,
+                100 * r["electricity_kwh"] / km if km > 0 else math.nan,
+                r["soc_delta"], r["max_trace_error_mps"]))
+    finally:
+        runner.close()
+    return report, out
+
+
+def format_results(powertrain: str, results: list[CycleResult]) -> str:
+    head = (f"{'vehicle':<12} {'status':<8} {'distance_km':>11} {'fuel_L':>8} {'elec_kWh':>9} "
+            f"{'L/100km':>8} {'kWh/100km':>9} {'SOC_change':>10} {'trace_err_mps':>13}")
+    lines = [f"powertrain {powertrain}", head]
+    for r in results:
+        lines.append(f"{r.vehicle_id:<12} {r.status[:8]:<8} {r.distance_m / 1000:11.3f} "
+                     f"{r.fuel_l:8.4f} {r.electricity_kwh:9.4f} {r.fuel_l_per_100km:8.3f} "
+                     f"{r.electricity_kwh_per_100km:9.3f} {r.soc_delta:10.5f} "
+                     f"{r.max_trace_error_mps:13.4f}")
+        if r.status != "ok":
+            lines.append(f"  {r.vehicle_id}: {r.status}")
+    return "\n".join(lines)
