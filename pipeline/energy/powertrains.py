@@ -145,7 +145,7 @@ def parse_table(name: str, raw: Any, workflow_path: str | Path | None) -> Powert
             raise PowertrainError(f"{where} key '{key}' is required")
     base = Path(workflow_path).resolve().parent if workflow_path else Path.cwd()
     fmu = Path(_str(raw, "fmu", where))
-    fmu = fmu if fmu.is_absolute() else base / fmu
+    fmu = (fmu if fmu.is_absolute() else base / fmu).resolve()
     choices = {"speed_unit": tuple(SPEED_UNITS), "fuel_unit": FUEL_UNITS,
                "electricity_unit": tuple(ELECTRICITY_UNITS)}
     defaults = {"speed_unit": "m/s", "fuel_unit": "L", "electricity_unit": "kWh"}

@@ -58,6 +58,22 @@ ENERGY_USE = {"cv": ("fuel_l_per_100km_all", "L/100 km"),
               "ev": ("electricity_kwh_per_100km_all", "kWh/100 km")}
 
 
+def energy_use(powertrain: str, f_sum: pd.DataFrame) -> tuple[str, str]:
+    """(fleet column, unit) of a powertrain's energy use: the built-ins by name, a declared
+    powertrain by what its results hold (electricity only: kWh/100 km; fuel only: L/100 km;
+    both or neither: MJ/km of fuel + electricity)."""
+    if powertrain in ENERGY_USE:
+        return ENERGY_USE[powertrain]
+    g = f_sum[f_sum["powertrain"] == powertrain]
+    fuel = g.get("fuel_l_per_100km_all_mean", pd.Series(dtype=float)).fillna(0.0)
+    elec = g.get("electricity_kwh_per_100km_all_mean", pd.Series(dtype=float)).fillna(0.0)
+    if len(g) and (fuel == 0).all() and (elec != 0).any():
+        return ENERGY_USE["ev"]
+    if len(g) and (elec == 0).all() and (fuel != 0).any():
+        return ("fuel_l_per_100km_all", "L/100 km")
+    return ("energy_mj_per_km_all", "MJ/km")
+
+
 # -- statistics ---------------------------------------------------------------------------------
 
 def mean_ci(values) -> tuple[float, float, int]:
@@ -500,7 +516,7 @@ def write_report(out_dir: Path) -> Path:
     if f_sum is None:
         idx.add("No energy results yet: figures 4–6 and the main results table are skipped.")
     else:
-        use = {pt: ENERGY_USE.get(pt, ("energy_mj_per_km_all", "MJ/km")) for pt in powertrains}
+        use = {pt: energy_use(pt, f_sum) for pt in powertrains}
         for ctrl in ctrls:
             sfx = f"_{ctrl}" if len(ctrls) > 1 else ""
 
@@ -548,14 +564,15 @@ def write_report(out_dir: Path) -> Path:
                 with np.errstate(divide="ignore", invalid="ignore"):
                     fuel = en["fuel_soc_corrected_l"] / en["distance_m"] * 1e5
                     elec = en["electricity_kwh"] / en["distance_m"] * 1e5
-                en["economy"] = np.where(en["powertrain"] == "ev", elec, fuel)
+                electric = [pt for pt in powertrains if use[pt][1] == "kWh/100 km"]
+                en["economy"] = np.where(en["powertrain"].isin(electric), elec, fuel)
                 for ctrl in ctrls:
                     sfx = f"_{ctrl}" if len(ctrls) > 1 else ""
                     panels = []
                     for title, ids in picks(ctrl, True):
                         for pt in powertrains:
-                            unit = "kWh/100 km" if pt == "ev" else "L/100 km"
-                            what = "electricity" if pt == "ev" else "fuel"
+                            unit = "kWh/100 km" if pt in electric else "L/100 km"
+                            what = "electricity" if pt in electric else "fuel"
                             panels.append((f"{title}: {pt.upper()}",
                                            en[en["scenario_id"].isin(ids)
                                               & (en["powertrain"] == pt)],
