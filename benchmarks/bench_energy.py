@@ -15,6 +15,13 @@ Synthetic input: the default workflow's road (3.65 km, 0.1 s steps) with Poisson
 250) match a ``workflows/default.toml`` run (2 flows x 4 penetrations, 10 min measured, about
 2000 vehicles); ``--vehicles 6000 --per-scenario 2000`` mimics 1 h scenarios at 2000 veh/h.
 Target (issue 5): >= 300 evaluations per second per worker.
+
+The generic FMI 2.0 path (issue 11) is measured too: 300 s traces at 0.1 s (3000 steps)
+through the FMI 2.0 builds of CV/EV/HEV (``fmus/fmi2/``, FMUs written in C) with
+``pipeline.energy.generic_fmu`` in this process (one instance, reset per trace), for the C loop
+and the Python loop, beside the FMI 3 whole-cycle path on the same traces; then the whole
+stage with the three FMI 2.0 builds declared as ``[powertrains.*]`` tables on 1 worker
+(``--generic-only`` skips the FMI 3 stage runs). Target: >= 300 evaluations/s/worker.
 """
 
 from __future__ import annotations
@@ -99,6 +106,61 @@ def _one_run(src: Path, workdir: Path, n_workers: int, wf) -> tuple[float, int, 
     return wall_s, rows, compute_s
 
 
+def _trace_300s(seed: int):
+    """A 300 s stop-and-go trace at 0.1 s (accelerations within about +-2 m/s^2)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    t = np.arange(3001) * 0.1
+    v = 14 + 9 * np.sin(2 * np.pi * t / (50 + 20 * rng.random())) + np.cumsum(rng.normal(0, 0.02, t.size))
+    return np.clip(v, 0.0, 35.0)
+
+
+def _bench_generic_in_process(n_traces: int) -> None:
+    import dataclasses
+
+    from pipeline import fmus2
+    from pipeline.energy.fmu_runner import PowertrainFMU
+    from pipeline.energy.generic_fmu import GenericFMU
+    from pipeline.energy.powertrains import builtin_specs
+
+    root = Path(__file__).resolve().parents[1] / "fmus"
+    f2 = fmus2.ensure_built(root)
+    traces = [_trace_300s(s) for s in range(n_traces)]
+    print(f"generic FMI 2.0 path, in one process: {n_traces} traces of 300 s at 0.1 s")
+    for name, spec in builtin_specs(root).items():
+        spec2 = dataclasses.replace(spec, fmu=str(f2[name]))
+        line = []
+        for label, make in (("FMI 3 whole-cycle", lambda: PowertrainFMU(spec.fmu)),
+                            ("FMI 2 generic, C loop", lambda: GenericFMU(spec2, loop="c")),
+                            ("FMI 2 generic, Python loop", lambda: GenericFMU(spec2, loop="python"))):
+            with make() as r:
+                r.run_cycle(traces[0], 0.1, 5.0)  # first call outside the clock
+                use = traces if "Python" not in label else traces[: max(3, n_traces // 10)]
+                t0 = time.perf_counter()
+                for v in use:
+                    r.run_cycle(v, 0.1, 5.0)
+                rate = len(use) / (time.perf_counter() - t0)
+            line.append(f"{label} {rate:.0f}/s")
+        print(f"  {name}: " + ", ".join(line) + f" (target {TARGET_PER_WORKER:.0f}/s/worker "
+              f"for the generic path)")
+
+
+def _generic_workflow(wf):
+    """``wf`` with the FMI 2.0 builds of CV/EV/HEV as declared powertrains (generic runner)."""
+    import dataclasses
+
+    from pipeline import fmus2
+    from pipeline.energy.powertrains import builtin_specs
+
+    root = Path(__file__).resolve().parents[1] / "fmus"
+    f2 = fmus2.ensure_built(root)
+    specs = {f"{n}_fmi2": dataclasses.replace(s, name=f"{n}_fmi2", fmu=str(f2[n]), builtin=False)
+             for n, s in builtin_specs(root).items()}
+    return dataclasses.replace(wf, powertrains=specs,
+                               energy=dataclasses.replace(wf.energy, powertrains=list(specs)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", nargs="?", type=Path, help="existing output folder with trajectories/")
@@ -108,7 +170,12 @@ def main() -> None:
     ap.add_argument("--per-scenario", type=int, default=250,
                     help="synthetic vehicles per scenario")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    ap.add_argument("--generic-traces", type=int, default=100,
+                    help="traces for the in-process generic FMI 2.0 measurement")
+    ap.add_argument("--generic-only", action="store_true",
+                    help="only the generic FMI 2.0 measurements")
     args = ap.parse_args()
+    _bench_generic_in_process(args.generic_traces)
 
     wf = load_workflow(args.workflow)
     workdir = Path(tempfile.mkdtemp(prefix="bench-energy-"))
@@ -127,6 +194,14 @@ def main() -> None:
 
         print(f"model: FMUs, powertrains: {','.join(wf.energy.powertrains)}, "
               f"vehicles_per_task: {wf.energy.vehicles_per_task}, cores: {os.cpu_count()}")
+        wall_s, rows, compute_s = _one_run(src, workdir, 1, _generic_workflow(wf))
+        print(f"generic FMI 2.0 path, energy stage on 1 worker (cv_fmi2, ev_fmi2, hev_fmi2): "
+              f"{rows} evaluations in {wall_s:.2f} s -> {rows / wall_s:.0f} evaluations/s/worker "
+              f"({'meets' if rows / wall_s >= TARGET_PER_WORKER else 'BELOW'} the "
+              f"{TARGET_PER_WORKER:.0f}/s/worker target); task compute "
+              f"{1e3 * compute_s / rows:.2f} ms per evaluation")
+        if args.generic_only:
+            return
         rates = {}
         for n in [int(w) for w in args.workers.split(",")]:
             wall_s, rows, compute_s = _one_run(src, workdir, n, wf)
