@@ -2,7 +2,8 @@
 
 The model (``roadload_ev_model.py``, written for this test) is exported as an FMI 2.0
 co-simulation FMU by PythonFMU, a different exporter from ours, declared in a workflow as a
-``[powertrains.*]`` table with non-SI units (km/h in, Wh out) and a parameter, and run through
+``[powertrains.*]`` table with non-SI units (km/h in, Wh out), an acceleration input and a
+parameter, and run through
 ``pipeline run study`` (traffic, energy, report). Every vehicle's battery energy is then
 recomputed here from its drive cycle with the same road-load formula, vectorised in numpy
 (an independent implementation of the physics), and must agree to 1 %. A fourth table runs
@@ -57,6 +58,7 @@ def study(tmp_path_factory):
 fmu = "models/roadload_ev.fmu"
 speed_input = "v_ref"
 speed_unit = "km/h"
+accel_input = "a_ref"
 electricity_output = "e_batt"
 electricity_unit = "Wh"
 step_s = 0.1

@@ -67,13 +67,15 @@ def test_fmi2_step_by_step_matches_fmi3_whole_cycle(built, data_dir, name, cycle
     v = load_epa_cycle(data_dir / f"{cycle}.csv", 0.1)
     with PowertrainFMU(f3[name]) as ref_runner:
         ref = ref_runner.run_cycle(v, 0.1, warmup_s=12.3)
-    spec = dataclasses.replace(builtin_specs()[name], fmu=str(f2[name]))
-    with GenericFMU(spec, loop="c") as g:
-        got = g.run_cycle(v, 0.1, warmup_s=12.3)
-        again = g.run_cycle(v, 0.1, warmup_s=12.3)  # after reset: the same numbers
-    for k in KEYS:
-        assert got[k] == pytest.approx(ref[k], rel=1e-9, abs=1e-12), k
-        assert again[k] == got[k], k
+    # the FMI 2 build, and the FMI 3 build driven step by step, through the generic runner
+    for path in (f2[name], f3[name]):
+        spec = dataclasses.replace(builtin_specs()[name], fmu=str(path))
+        with GenericFMU(spec, loop="c") as g:
+            got = g.run_cycle(v, 0.1, warmup_s=12.3)
+            again = g.run_cycle(v, 0.1, warmup_s=12.3)  # after reset: the same numbers
+        for k in KEYS:
+            assert got[k] == pytest.approx(ref[k], rel=1e-9, abs=1e-12), (path, k)
+            assert again[k] == got[k], k
     assert ref["energy_mj"] > 1.0
 
 
