@@ -96,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
     b.add_argument("--fmi", choices=("2", "3", "both"), default="both",
                    help="FMI version(s) to build (default both; FMI 2 builds go to DEST/fmi2)")
-    c = fsub.add_parser("capability", help="CV acceleration capability map vs the MPC bounds")
+    c = fsub.add_parser("capability", help="CV, EV, HEV acceleration capability vs the traffic's (MPC bounds, humans' max)")
     c.add_argument("--dest", default="fmus/capability", help="output folder")
 
     pl = sub.add_parser("plot", help="time-space density and speed plots of one scenario")

@@ -175,3 +175,29 @@ def validate(path: Path) -> list[str]:
     from fmpy.validation import validate_fmu
 
     return list(validate_fmu(str(path)))
+
+
+def build_and_check(dest_dir: Path = Path("fmus"), force: bool = False
+                    ) -> dict[str, tuple[Path, list[str], str | None]]:
+    """Build (stale ones, or all with ``force``), validate and reference-check the FMI 2 FMUs.
+
+    The reference check runs ``vehicle_models/<name>/reference_results.csv`` (made with the
+    FMI 3 builds) through the FMI 2 build with the generic step-by-step runner, so it also
+    checks that both builds agree. Returns {name: (path, validation problems, reference
+    mismatch or None)}."""
+    import dataclasses
+
+    from pipeline.energy.generic_fmu import GenericFMU
+    from pipeline.energy.powertrains import builtin_specs
+
+    out = {}
+    for name, path in ensure_built(dest_dir, force).items():
+        problems = validate(path)
+        spec = dataclasses.replace(builtin_specs()[name], fmu=str(Path(path).resolve()))
+        try:
+            with GenericFMU(spec) as runner:
+                bad = _f3.reference_mismatch(name, runner)
+        except Exception as exc:  # a failed FMI call is a failed check, reported in one line
+            bad = f"the reference cycle failed ({type(exc).__name__}: {_f3._one_line(exc)})"
+        out[name] = (path, problems, bad)
+    return out

@@ -11,8 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from pipeline.energy.cycle import CycleRules, build_cycle
-from pipeline.energy.sources import TraceReport, read_traces
+from pipeline.energy.cycle import build_cycle
+from pipeline.energy.sources import TraceReport, external_rules, read_traces, route_position_m
 
 
 @dataclass(frozen=True)
@@ -43,8 +43,6 @@ def make_runner(spec, fmu_path: str):
 
 def evaluate_file(path, powertrain: str, wf) -> tuple[TraceReport, list[CycleResult]]:
     """Evaluate every trace of ``path`` with the workflow's powertrain ``powertrain``."""
-    import numpy as np
-
     from pipeline.energy.powertrains import PowertrainError, builtin_specs
     from pipeline.energy.stage import _plan_powertrains
 
@@ -56,16 +54,17 @@ def evaluate_file(path, powertrain: str, wf) -> tuple[TraceReport, list[CycleRes
 
     wf1 = dataclasses.replace(wf, powertrains={powertrain: specs[powertrain]},
                               energy=dataclasses.replace(wf.energy, powertrains=[powertrain]))
-    ((_, fmu_path),), _ = _plan_powertrains(wf1, [powertrain], None)
-    rules = dataclasses.replace(CycleRules.from_workflow(wf), whole_trace=True, min_duration_s=0.0)
+    ((_, fmu_path),), _, _ = _plan_powertrains(wf1, [powertrain], None)
+    rules = dataclasses.replace(external_rules(wf), min_duration_s=0.0)
     traces, report = read_traces(path, wf.road.step_s)
     runner = make_runner(specs[powertrain], fmu_path)
     out = []
     try:
         for tr in traces:
-            outcome = build_cycle(tr.time_s, np.zeros_like(tr.time_s), tr.speed_mps, rules)
+            outcome = build_cycle(tr.time_s, route_position_m(tr.speed_mps, tr.dt_s), tr.speed_mps,
+                                  rules)
             if not outcome.ok:
-                out.append(CycleResult(tr.vehicle_id, outcome.status, *([math.nan] * 7)))
+                out.append(CycleResult(tr.vehicle_id, str(outcome.status), *([math.nan] * 7)))
                 continue
             c = outcome.cycle
             r = runner.run_cycle(c.speed_mps, c.dt_s, warmup_s=c.warmup_s)

@@ -39,6 +39,9 @@ import pandas as pd
 from pipeline.errors import InputError
 
 MAX_SPEED_MPS = 100.0  # 360 km/h: above it, the unit is almost certainly not m/s
+# Bound on |dv/dt| of an external trace (the cycle checks of pipeline.energy.cycle): 1.5 g,
+# beyond any road car's braking or launch; a larger step is a recording defect.
+MAX_ACCEL_MPS2 = 15.0
 MAX_GAP_S = 5.0
 _STEP_REL_TOL = 1e-3
 
@@ -205,6 +208,23 @@ def read_traces(path: str | Path, step_s: float) -> tuple[list[Trace], TraceRepo
 
 # ---- into an output folder ---------------------------------------------------------------
 
+
+def external_rules(wf):
+    """Cycle rules for traces from elsewhere: evaluated whole, with the trace checks of
+    :mod:`pipeline.energy.cycle` but bounds of any road car, not of our road's traffic."""
+    import dataclasses
+
+    from pipeline.energy.cycle import CycleRules
+
+    return dataclasses.replace(CycleRules.from_workflow(wf), whole_trace=True,
+                               speed_max_mps=MAX_SPEED_MPS, accel_min_mps2=-MAX_ACCEL_MPS2,
+                               accel_max_mps2=MAX_ACCEL_MPS2)
+
+
+def route_position_m(speed_mps: np.ndarray, dt_s: float) -> np.ndarray:
+    """Distance along the route from speed (trapezoid), from 0."""
+    return np.concatenate([[0.0], np.cumsum(0.5 * (speed_mps[1:] + speed_mps[:-1]) * dt_s)])
+
 #: manifest.json field listing the scenarios imported from external traces (evaluated whole).
 MANIFEST_KEY = "external_traces"
 
@@ -218,8 +238,9 @@ def _trajectory_table(traces: list[Trace]):
     for tr in traces:
         n = len(tr.time_s)
         # Distance along the route from speed (trapezoid): FCD lane positions restart per edge.
-        pos = np.concatenate([[0.0], np.cumsum(0.5 * (tr.speed_mps[1:] + tr.speed_mps[:-1]) * tr.dt_s)])
-        acc = np.gradient(tr.speed_mps, tr.dt_s) if n > 1 else np.zeros(n)
+        pos = route_position_m(tr.speed_mps, tr.dt_s)
+        # SUMO's convention (backward difference), which the cycle checks compare against
+        acc = np.concatenate([[0.0], np.diff(tr.speed_mps) / tr.dt_s])
         cols["scenario_id"] += [tr.scenario_id] * n
         cols["vehicle_id"] += [tr.vehicle_id] * n
         cols["time_s"] += list(tr.time_s)
