@@ -177,13 +177,31 @@ def validate(path: Path) -> list[str]:
     return list(validate_fmu(str(path)))
 
 
+#: The reference figures the generic runner reports with the same meaning as the FMI 3 runner
+#: (it has no loss breakdown, and no SOC-corrected fuel for a model it does not know).
+REFERENCE_KEYS = ("distance_m", "duration_s", "fuel_l", "electricity_kwh", "soc_delta",
+                  "max_trace_error_mps", "energy_mj")
+
+
+def _reference_mismatch(name: str, runner) -> str | None:
+    import math
+
+    for cycle, speed, expected in _f3._reference_cases(name):
+        got = runner.run_cycle(speed, _f3.REFERENCE_DT_S)
+        for key, want in expected:
+            if key in REFERENCE_KEYS and not math.isclose(
+                    got[key], want, rel_tol=_f3.REFERENCE_REL_TOL, abs_tol=_f3.REFERENCE_ABS_TOL):
+                return f"{cycle}: {key} = {got[key]:.10g}, reference {want:.10g}"
+    return None
+
+
 def build_and_check(dest_dir: Path = Path("fmus"), force: bool = False
                     ) -> dict[str, tuple[Path, list[str], str | None]]:
     """Build (stale ones, or all with ``force``), validate and reference-check the FMI 2 FMUs.
 
     The reference check runs ``vehicle_models/<name>/reference_results.csv`` (made with the
     FMI 3 builds) through the FMI 2 build with the generic step-by-step runner, so it also
-    checks that both builds agree. Returns {name: (path, validation problems, reference
+    checks that both builds agree (on :data:`REFERENCE_KEYS`). Returns {name: (path, validation problems, reference
     mismatch or None)}."""
     import dataclasses
 
@@ -196,7 +214,7 @@ def build_and_check(dest_dir: Path = Path("fmus"), force: bool = False
         spec = dataclasses.replace(builtin_specs()[name], fmu=str(Path(path).resolve()))
         try:
             with GenericFMU(spec) as runner:
-                bad = _f3.reference_mismatch(name, runner)
+                bad = _reference_mismatch(name, runner)
         except Exception as exc:  # a failed FMI call is a failed check, reported in one line
             bad = f"the reference cycle failed ({type(exc).__name__}: {_f3._one_line(exc)})"
         out[name] = (path, problems, bad)
