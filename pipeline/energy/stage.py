@@ -398,6 +398,10 @@ def _plan_powertrains(wf, powertrains: list[str], fmu_paths: dict[str, Path] | N
         paths[p] = Path(spec.fmu)
         if not check_spec(spec).whole_cycle:
             generic.append((p, spec))
+            if not spec.speed_output:
+                print(f"energy: warning: {spec.source} has no speed_output: whether the model "
+                      f"followed the trace is not checked (max_trace_error_mps is NaN)",
+                      file=sys.stderr)
     declared = tuple(p for p in powertrains if not specs[p].builtin)
     return tuple((p, str(Path(paths[p]).resolve())) for p in powertrains), tuple(generic), declared
 
