@@ -29,7 +29,8 @@ How the work is cut and why
   most ``energy.max_trace_error_mps``, else ``failed: trace not followed``); the statuses are
   those of :mod:`pipeline.energy.status`, counted per powertrain and reason in the summary line.
 * Before a worker evaluates anything it runs each FMU once through its reference cycles
-  (:func:`pipeline.fmus.check_fmu`, about 10 ms per FMU); an FMU that does not load or does not
+  (:func:`pipeline.fmus.check_fmu`, about 20 ms per worker for all three FMUs on top of
+  loading them, which a worker does anyway); an FMU that does not load or does not
   reproduce ``vehicle_models/<name>/reference_results.csv`` raises ``FmuCheckError``, and the
   driver stops the run at once with that one line (``ExitCode.FMU_CHECK``): a broken binary
   would otherwise fail every row of its powertrain.
@@ -71,7 +72,7 @@ import pyarrow.parquet as pq
 from pipeline import store
 from pipeline.energy import status as st
 from pipeline.energy.cycle import CycleRules, build_cycle
-from pipeline.errors import CorruptPartitionError, FmuCheckError, StaleError
+from pipeline.errors import CorruptPartitionError, FmuCheckError, InputError, StaleError
 from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, file_sha256
 from pipeline.schema import ENERGY
 
@@ -210,6 +211,19 @@ def _read_chunk(task: ChunkTask) -> pa.Table:
     return table.unify_dictionaries().combine_chunks()
 
 
+def _vehicle_control_volumes(task: ChunkTask) -> dict[str, CycleRules] | None:
+    """On a user's network each vehicle has its own control volume on its own route (the
+    traffic stage's ``vehicles`` dataset, schema.VEHICLES); None on the single-lane road."""
+    out_dir = Path(task.out_dir)
+    if not store.has_partition(out_dir, "vehicles", task.scenario_id):
+        return None
+    veh = store.read_partition(out_dir, "vehicles", task.scenario_id)
+    return {r.vehicle_id: dataclasses.replace(task.rules, cv_start_m=r.cv_start_m,
+                                              cv_end_m=r.cv_end_m,
+                                              road_length_m=r.route_length_m)
+            for r in veh.itertuples() if math.isfinite(r.cv_start_m)}
+
+
 def _group_rows(table: pa.Table) -> dict[str, np.ndarray]:
     """Row indices of each vehicle, in time order."""
     if table.num_rows == 0:
@@ -271,6 +285,7 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             _get_runner(task.runner, fmu_path, powertrain, powertrain not in task.declared)
     table = _read_chunk(task)
     rows = _group_rows(table)
+    own_cv = _vehicle_control_volumes(task)
     t_all = table.column("time_s").to_numpy()
     x_all = table.column("position_m").to_numpy()
     v_all = table.column("speed_mps").to_numpy()
@@ -289,9 +304,13 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             status = st.Reason.NO_ROWS()
         else:
             driver = driver_names[driver_codes[idx[0]]]
-            outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], task.rules,
-                                  None if a_all is None else a_all[idx])
-            status = outcome.status
+            rules = task.rules if own_cv is None else own_cv.get(vid)
+            if rules is None:
+                outcome, status = None, st.Reason.OFF_ROUTE()
+            else:
+                outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], rules,
+                                      None if a_all is None else a_all[idx])
+                status = outcome.status
         for powertrain, fmu_path in task.fmu_paths:
             res, row_status = _empty_result(), status
             if outcome is not None and outcome.ok:
@@ -466,8 +485,11 @@ def is_retryable(status: str) -> bool:
     out of memory, an FMU since rebuilt), so a partition holding such rows is not done and is
     evaluated again by the next run. Failures that follow from the input data (a bad
     trajectory, too short, trace not followed) are deterministic: kept, not retried."""
-    return st.parse_status(status).reason in (st.Reason.MODEL_ERROR,
-                                              st.Reason.MODEL_NON_FINITE)
+    try:
+        reason = st.parse_status(status).reason
+    except ValueError:  # not a status of this version (its fingerprint differs anyway)
+        return False
+    return reason in (st.Reason.MODEL_ERROR, st.Reason.MODEL_NON_FINITE)
 
 
 def _fmu_hashes(fmu_pairs) -> dict[str, str]:
@@ -625,6 +647,8 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
+    if workers is not None and workers < 1:  # LocalCluster(n_workers<1) waits forever
+        raise InputError(f"workers={workers}: expected a whole number >= 1")
     if scheduler is None:
         cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
                                processes=True, dashboard_address=None)
