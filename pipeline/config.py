@@ -175,6 +175,10 @@ class Workflow:
         d["powertrains"] = json.loads(json.dumps(d["powertrains"]))
         for spec in d["powertrains"].values():
             spec.pop("source", None)  # where it was declared: no number depends on it
+            if spec.get("builtin"):
+                # fmus/<name>.fmu of this checkout; its contents are fingerprinted by hash
+                # (provenance ``fmus``), so a moved checkout does not make results stale
+                spec.pop("fmu", None)
         return d
 
 
