@@ -448,37 +448,57 @@ def check_or_rebuild(name: str, dest_dir: Path) -> tuple[Path, str]:
     return path, f"rebuilt ({why})"
 
 
-def build_command(dest_dir: Path = Path("fmus"), force: bool = False) -> int:
+def build_command(dest_dir: Path = Path("fmus"), force: bool = False,
+                  fmi: tuple[int, ...] = (3, 2)) -> int:
     """Entry point for ``pipeline fmus build``: build (all if ``force``, else stale ones),
     validate, check each FMU against its reference results (rebuilding one that fails), print a
-    short table. Returns ``ExitCode.OK`` if all three FMUs are valid and reproduce their
-    reference results, ``ExitCode.FMU_CHECK`` if one does not, ``ExitCode.INTERNAL`` if the
-    build itself failed."""
-    try:
-        paths = build_all(dest_dir) if force else ensure_built(dest_dir)
-    except (FmuBuildError, ValueError) as exc:
-        print(f"FMU build failed: {exc}", file=sys.stderr)
-        return ExitCode.INTERNAL
+    short table. ``fmi`` selects the FMI versions: 3 (``dest_dir/*.fmu``) and 2
+    (``dest_dir/fmi2/*.fmu``, :mod:`pipeline.fmus2`). Returns ``ExitCode.OK`` if every FMU is
+    valid and reproduces its reference results, ``ExitCode.FMU_CHECK`` if one does not,
+    ``ExitCode.INTERNAL`` if the build itself failed."""
     status = ExitCode.OK
-    print(f"{'model':<6} {'size_kB':>8}  {'validation':<10} {'reference':<10} fmu")
-    for name, path in paths.items():
-        notes = []
+    if 3 in fmi:
         try:
-            path, ref = check_or_rebuild(name, Path(dest_dir))
-            if ref != "ok":
-                notes.append(ref)
-                ref = "rebuilt"
-        except (FmuCheckError, FmuBuildError) as exc:
-            ref = "FAILED"
-            notes.append(str(exc))
-            status = ExitCode.FMU_CHECK
-        problems = validate(path)
-        if problems:
-            status = ExitCode.FMU_CHECK
-        print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  "
-              f"{'ok' if not problems else 'FAILED':<10} {ref:<10} {path}")
-        for p in problems + notes:
-            print(f"       - {p}")
+            paths = build_all(dest_dir) if force else ensure_built(dest_dir)
+        except (FmuBuildError, ValueError) as exc:
+            print(f"FMU build failed: {exc}", file=sys.stderr)
+            return ExitCode.INTERNAL
+        print(f"{'model':<6} {'size_kB':>8}  {'validation':<10} {'reference':<10} fmu")
+        for name, path in paths.items():
+            notes = []
+            try:
+                path, ref = check_or_rebuild(name, Path(dest_dir))
+                if ref != "ok":
+                    notes.append(ref)
+                    ref = "rebuilt"
+            except (FmuCheckError, FmuBuildError) as exc:
+                ref = "FAILED"
+                notes.append(str(exc))
+                status = ExitCode.FMU_CHECK
+            problems = validate(path)
+            if problems:
+                status = ExitCode.FMU_CHECK
+            print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  "
+                  f"{'ok' if not problems else 'FAILED':<10} {ref:<10} {path}")
+            for p in problems + notes:
+                print(f"       - {p}")
+    if 2 in fmi:
+        from pipeline import fmus2
+
+        try:
+            results = fmus2.build_and_check(Path(dest_dir), force)
+        except (FmuBuildError, ValueError) as exc:
+            print(f"FMU build failed: {exc}", file=sys.stderr)
+            return ExitCode.INTERNAL
+        print(f"{'FMI 2':<6} {'size_kB':>8}  {'validation':<10} {'reference':<10} fmu")
+        for name, (path, problems, bad) in results.items():
+            if problems or bad:
+                status = ExitCode.FMU_CHECK
+            print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  "
+                  f"{'ok' if not problems else 'FAILED':<10} {'ok' if not bad else 'FAILED':<10} "
+                  f"{path}")
+            for p in problems + ([bad] if bad else []):
+                print(f"       - {p}")
     if status != ExitCode.OK:
         print("error: an FMU failed its validation or reference check (details above)",
               file=sys.stderr)

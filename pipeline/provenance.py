@@ -41,7 +41,8 @@ DEPENDS_ON: dict[str, dict[str, Any]] = {
     # trajectories and the scenario row are made together by one SUMO run
     "traffic": {"study": ("duration_s",), "road": "*", "vehicle": "*", "humans": "*",
                 "cav": "*", "mpc": "*"},
-    "energy": {"road": ("length_m", "boundary_m", "step_s"), "energy": "*"},
+    "energy": {"road": ("length_m", "boundary_m", "step_s"), "energy": "*",
+               "powertrains": "*"},  # the [powertrains.*] specs (FMU contents: ``fmus``)
 }
 EXCLUDED = {"road.cell_length_m", "road.cell_time_s", "energy.vehicles_per_task"}
 

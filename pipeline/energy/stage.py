@@ -111,6 +111,11 @@ class ChunkTask:
     # row groups (trajectories are written in time order), so a task reads about its own
     # share of the partition rather than all of it.
     time_window_s: tuple[float, float] = (-math.inf, math.inf)
+    # Powertrains run step by step by pipeline.energy.generic_fmu (name -> PowertrainSpec);
+    # the others use ``runner`` (our whole-cycle interface).
+    generic: tuple[tuple[str, Any], ...] = ()
+    # Declared (not built-in) powertrains: no reference check, see _get_runner.
+    declared: tuple[str, ...] = ()
 
 
 # ---- worker side -------------------------------------------------------------------------
@@ -147,24 +152,38 @@ def _check_fmu_once(powertrain: str, fmu_path: str) -> None:
         raise _CHECKED[key]
 
 
-def _get_runner(spec: str, fmu_path: str, powertrain: str):
+def _get_runner(spec: str, fmu_path: str, powertrain: str, check: bool = True):
     # mtime in the key: a rebuilt FMU must not be served by the instance of the old one. The
     # thread id: an FMU instance is not thread-safe, and a worker of an external cluster may
     # run several threads (ours run one, so this is still one instance per process).
     key = (spec, fmu_path, os.stat(fmu_path).st_mtime_ns, threading.get_ident())
     inst = _RUNNERS.get(key)
     if inst is None:
-        _check_fmu_once(powertrain, fmu_path)
+        if check:  # declared FMUs have no reference results: checked at workflow load
+            _check_fmu_once(powertrain, fmu_path)
         inst = _RUNNERS.get(key)  # the checked instance, for the default runner
         if inst is None:
             inst = _RUNNERS[key] = _load_factory(spec)(fmu_path)
     return inst
 
 
-def _drop_runner(spec: str, fmu_path: str) -> None:
-    """Forget an instance after a model error (without freeing it, see the module docs)."""
+def _get_generic(spec):
+    """The per-process GenericFMU instance of a powertrain spec (same caching rules)."""
+    key = ("generic", spec, os.stat(spec.fmu).st_mtime_ns, threading.get_ident())
+    inst = _RUNNERS.get(key)
+    if inst is None:
+        from pipeline.energy.generic_fmu import GenericFMU
+
+        inst = _RUNNERS[key] = GenericFMU(spec)
+    return inst
+
+
+def _drop_runner(spec, fmu_path: str) -> None:
+    """Forget an instance after a model error (without freeing it, see the module docs);
+    ``spec`` is a runner name, or a PowertrainSpec for the generic runner's instances."""
     me = threading.get_ident()
-    for key in [k for k in _RUNNERS if k[0] == spec and k[1] == fmu_path and k[3] == me]:
+    for key in [k for k in _RUNNERS if k[-1] == me and (
+            (k[0] == spec and k[1] == fmu_path) or (k[0] == "generic" and k[1] == spec))]:
         del _RUNNERS[key]
 
 
@@ -232,17 +251,20 @@ def _empty_result() -> dict[str, float]:
     return {k: math.nan for k in _RESULT_KEYS}
 
 
-def _judge(powertrain: str, out: dict, limit_mps: float) -> tuple[st.RowStatus, dict]:
+def _judge(powertrain: str, out: dict, limit_mps: float,
+           trace_known: bool = True) -> tuple[st.RowStatus, dict]:
     """The row status and figures of one model result: ``ok`` only with finite figures and a
     trace error within ``limit_mps``. A failed row keeps no energy figures (only, when the trace
-    was not followed, the error and the duration, which say by how much)."""
+    was not followed, the error and the duration, which say by how much). ``trace_known`` is
+    False for a declared FMU without a ``speed_output``: its trace error is unknown (NaN) and
+    cannot be checked (README, powertrain tables)."""
     res = {k: float(out.get(k, math.nan)) for k in _RESULT_KEYS}
-    bad = [k for k in ("distance_m", "energy_mj", "max_trace_error_mps")
+    bad = [k for k in ("distance_m", "energy_mj") + (("max_trace_error_mps",) if trace_known else ())
            if not math.isfinite(res[k])]
     if bad:
         return st.Reason.MODEL_NON_FINITE(powertrain=powertrain, key=bad[0]), _empty_result()
     err = res["max_trace_error_mps"]
-    if err > limit_mps:
+    if trace_known and err > limit_mps:
         kept = {**_empty_result(), "max_trace_error_mps": err, "duration_s": res["duration_s"]}
         return st.Reason.TRACE_NOT_FOLLOWED(error=err, limit=float(limit_mps)), kept
     return st.OK, res
@@ -255,8 +277,12 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
     partition or a missing runner module raises (and is retried by dask).
     """
     # Every FMU passes its reference check in this process before any vehicle is evaluated.
+    generic = dict(task.generic)
     for powertrain, fmu_path in task.fmu_paths:
-        _get_runner(task.runner, fmu_path, powertrain)
+        if powertrain in generic:
+            _get_generic(generic[powertrain])
+        else:
+            _get_runner(task.runner, fmu_path, powertrain, powertrain not in task.declared)
     table = _read_chunk(task)
     rows = _group_rows(table)
     own_cv = _vehicle_control_volumes(task)
@@ -289,15 +315,18 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             res, row_status = _empty_result(), status
             if outcome is not None and outcome.ok:
                 cyc = outcome.cycle
+                gspec = generic.get(powertrain)
                 try:
-                    out = _get_runner(task.runner, fmu_path, powertrain).run_cycle(
-                        cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
-                    row_status, res = _judge(powertrain, out, task.rules.max_trace_error_mps)
+                    model = _get_generic(gspec) if gspec is not None else _get_runner(
+                        task.runner, fmu_path, powertrain, powertrain not in task.declared)
+                    out = model.run_cycle(cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
+                    row_status, res = _judge(powertrain, out, task.rules.max_trace_error_mps,
+                                             trace_known=gspec is None or bool(gspec.speed_output))
                 except FmuCheckError:  # the FMU file changed under the run and is broken
                     raise
                 except Exception as exc:  # one vehicle's model failure must not stop the run
                     if not isinstance(exc, ValueError):  # a rejected input leaves it usable
-                        _drop_runner(task.runner, fmu_path)
+                        _drop_runner(gspec if gspec is not None else task.runner, fmu_path)
                     row_status = st.Reason.MODEL_ERROR(
                         powertrain=powertrain, error=f"{type(exc).__name__}: {exc}")
             dist_m = res["distance_m"]
@@ -366,15 +395,50 @@ def _default_fmu_paths(powertrains: list[str]) -> dict[str, Path]:
     return {p: Path(built[p]) for p in powertrains}
 
 
+def _plan_powertrains(wf, powertrains: list[str], fmu_paths: dict[str, Path] | None):
+    """(powertrain, FMU path) pairs in output order, the specs run step by step, and the
+    declared (not built-in) powertrains.
+
+    Built-in powertrains (and any FMU that declares our whole-cycle interface) use the
+    whole-cycle runner; every other declared FMU runs through ``generic_fmu``.
+    """
+    from pipeline.energy.powertrains import builtin_specs, check_spec
+
+    specs = {**builtin_specs(), **getattr(wf, "powertrains", {})}
+    builtin = [p for p in powertrains if specs[p].builtin and not (fmu_paths and p in fmu_paths)]
+    paths = dict(fmu_paths or {})
+    if builtin:
+        paths.update(_default_fmu_paths(builtin))
+    generic = []
+    for p in powertrains:
+        if p in paths:
+            continue
+        spec = specs[p]
+        paths[p] = Path(spec.fmu)
+        if not check_spec(spec).whole_cycle:
+            generic.append((p, spec))
+            if not spec.speed_output:
+                print(f"energy: warning: {spec.source} has no speed_output: whether the model "
+                      f"followed the trace is not checked (max_trace_error_mps is NaN)",
+                      file=sys.stderr)
+    declared = tuple(p for p in powertrains if not specs[p].builtin)
+    return tuple((p, str(Path(paths[p]).resolve())) for p in powertrains), tuple(generic), declared
+
+
 def _rules_by_scenario(wf, out_dir: Path, scenario_ids: list[str]) -> dict[str, CycleRules]:
     from pipeline.energy.aggregate import read_scenarios
 
+    from pipeline.energy.sources import MANIFEST_KEY, external_rules
+
     info = read_scenarios(out_dir)
+    external = set(store.read_manifest(out_dir).get(MANIFEST_KEY, []))
     rules = {}
     unknown = []
     for sid in scenario_ids:
         row = info.get(sid)
-        if row is None:
+        if sid in external:  # imported traces: evaluated whole (pipeline.energy.sources)
+            rules[sid] = external_rules(wf)
+        elif row is None:
             unknown.append(sid)
             rules[sid] = CycleRules.from_workflow(wf)
         else:
@@ -539,8 +603,7 @@ def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, re
         raise FileNotFoundError(f"{out_dir / 'trajectories'}: no trajectory partitions "
                                 f"(run the traffic stage first)")
     powertrains = list(wf.energy.powertrains)
-    paths = fmu_paths if fmu_paths is not None else _default_fmu_paths(powertrains)
-    fmu_pairs = tuple((p, str(Path(paths[p]).resolve())) for p in powertrains)
+    fmu_pairs, generic, declared = _plan_powertrains(wf, powertrains, fmu_paths)
     todo, want, rules, upstream = plan(wf, out_dir, scenario_ids, fmu_pairs, runner,
                                        rerun_stale)
     store.remove_stale_temporaries(out_dir)
@@ -561,7 +624,7 @@ def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, re
 
     if todo:
         _run_tasks(out_dir, todo, rules, fmu_pairs, runner, wf.energy.vehicles_per_task,
-                   scheduler, workers, progress, want)
+                   scheduler, workers, progress, want, generic, declared)
     energy_fps = {s: want[s] for s in scenario_ids}
     fleet_fp = Fingerprint("fleet", code=code_version("fleet"),
                            inputs={s: fp.digest for s, fp in sorted(energy_fps.items())})
@@ -578,7 +641,9 @@ def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, re
 def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRules],
                fmu_pairs: tuple[tuple[str, str], ...], runner: str, per_task: int,
                scheduler: str | None, workers: int | None, progress: bool,
-               fingerprints: dict[str, Fingerprint]) -> None:
+               fingerprints: dict[str, Fingerprint],
+               generic: tuple[tuple[str, Any], ...] = (),
+               declared: tuple[str, ...] = ()) -> None:
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
@@ -612,7 +677,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
                 _write_scenario(out_dir, sid, [], 0, fingerprints[sid])
             for k, chunk in enumerate(chunks):
                 task = ChunkTask(str(out_dir.resolve()), sid, chunk.vehicle_ids, rules[sid],
-                                 fmu_pairs, runner, chunk.time_window_s)
+                                 fmu_pairs, runner, chunk.time_window_s, generic, declared)
                 fut = client.submit(evaluate_chunk, task, key=f"energy-{run_token}-{sid}-{k}",
                                     retries=3, pure=False)
                 futures[fut] = sid
