@@ -121,7 +121,7 @@ INPUT_CASES = {
     "bad-override-syntax": (lambda t: ["-w", SMOKE, "--set", "duration"], "traffic",
                             r"override 'duration': expected section.key=value"),
     "unknown-powertrain": (lambda t: ["-w", SMOKE, "--set", 'energy.powertrains=["fcev"]'],
-                           "energy", r"'energy.powertrains' = 'fcev' is not allowed"),
+                           "energy", r"'energy.powertrains' names 'fcev', which is neither built in"),
     "mpc-unknown-key": (lambda t: ["-w", SMOKE, "--set", "mpc.horizon=3"], "traffic",
                         r"unknown key 'mpc.horizon'"),
     "mpc-horizon-not-int": (lambda t: ["-w", SMOKE, "--set", "mpc.anticipative.horizon_stages=2.5"],
@@ -301,9 +301,15 @@ def test_fingerprints_in_metadata_and_manifest(run_dir):
 # ---- damaged files -------------------------------------------------------------------------
 
 def _flip_middle(path: Path, n: int = 64) -> None:
+    """Damage bytes inside the largest column chunk's pages (not the footer)."""
+    import pyarrow.parquet as pq
+
+    rg = pq.ParquetFile(path).metadata.row_group(0)
+    col = max((rg.column(i) for i in range(rg.num_columns)),
+              key=lambda c: c.total_compressed_size)
     b = bytearray(path.read_bytes())
-    mid = len(b) // 3
-    for i in range(mid, mid + n):
+    mid = col.data_page_offset + col.total_compressed_size // 2
+    for i in range(mid, min(mid + n, col.data_page_offset + col.total_compressed_size)):
         b[i] ^= 0x5A
     path.write_bytes(bytes(b))
 
