@@ -113,7 +113,8 @@ def test_fmus_build_detects_and_rebuilds_a_broken_fmu(built, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "fmus", "build", "--dest",
                            str(dest)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == ExitCode.OK, proc.stdout + proc.stderr
-    rows = {line.split()[0]: line.split() for line in proc.stdout.splitlines()[1:]
+    fmi3_table = proc.stdout.split("\nFMI 2")[0].splitlines()[1:]  # (then the FMI 2 FMUs)
+    rows = {line.split()[0]: line.split() for line in fmi3_table
             if line.split() and line.split()[0] in fmus.MODELS}
     assert rows["cv"][3] == "rebuilt" and rows["ev"][3] == "ok" and rows["hev"][3] == "ok"
     assert "the FMU does not load" in proc.stdout
@@ -141,7 +142,7 @@ def test_fmus_build_fails_loudly_when_the_rebuild_still_mismatches(built, tmp_pa
         fmus._reference_cases.cache_clear()
     out = capsys.readouterr()
     assert code == ExitCode.FMU_CHECK
-    hev = next(line for line in out.out.splitlines() if line.startswith("hev"))
+    hev = next(line for line in out.out.splitlines() if line.startswith("hev"))  # FMI 3 first
     assert hev.split()[3] == "FAILED"
     assert f"does not reproduce {path}: hwfet: fuel_l" in out.out
     assert "also after a rebuild" in out.out
