@@ -7,9 +7,9 @@ realised acceleration still differs from the command is counted as a SUMO interv
 collisions are detected by SUMO (``--collision.action warn``) and by our own gap check.
 
 The hot loop works on arrays, never on per-vehicle Python objects: per step one lane read of the
-vehicle ids, three bulk getter sweeps (position, speed, acceleration; plain libsumo getters
-through ``map``, which measured faster than subscriptions, FIELD-NOTES), integer vehicle indices
-(``Vehicles``) for everything else, one call to the MPC fleet for all MPC CAVs
+vehicle ids, three bulk getter sweeps (position, speed, acceleration: plain libsumo getters
+through ``map``; FIELD-NOTES measured them faster than subscriptions in libsumo, not re-measured
+here), integer vehicle indices for everything else, one call to the MPC fleet for all MPC CAVs
 (``pipeline.control.mpc.fleet``) and one ``setAcceleration`` per CAV. Leaders come from
 ``_leaders`` (on one lane: the next vehicle downstream); a lane-changing network replaces that
 function and may change a CAV's leader at any step: the fleet call takes the leader per step.
