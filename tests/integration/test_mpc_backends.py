@@ -122,3 +122,13 @@ def test_auto_falls_back_to_python_and_says_why(monkeypatch):
     assert fleet.backend == "python" and "no C compiler" in note
     with pytest.raises(BuildError, match="no C compiler"):
         make_fleet(MPCSettings(), "native")
+
+
+def test_build_products_stay_out_of_the_fingerprinted_sources():
+    # pipeline/control is hashed into the traffic fingerprint: a build there would make every
+    # trajectory partition look stale to the next run.
+    from pipeline.control.mpc.native.build import BUILD_ROOT
+    from pipeline.provenance import ROOT, STAGE_SOURCES
+
+    for rel in STAGE_SOURCES["traffic"]:
+        assert not BUILD_ROOT.resolve().is_relative_to((ROOT / rel).resolve())

@@ -11,7 +11,8 @@ Steps (all local, no network):
 3. The four workspaces, ``mpc_fleet.c`` and the OSQP objects are linked with the system C
    compiler (``$CC``, default ``cc``), as ``pipeline/fmus.py`` builds the FMUs.
 
-The cache key is a hash of everything that determines the binary: the generated workspaces
+The cache (``BUILD_ROOT``: ``$PIPELINE_MPC_BUILD_DIR``, else ``~/.cache/cav-energy-pipeline/
+mpc-native``) is keyed by a hash of everything that determines the binary: the generated workspaces
 (hence every setting that shapes the QP), ``mpc_fleet.[ch]``, the OSQP sources, the compiler
 and flags. A build goes to a temporary folder and is renamed into place, so concurrent runs
 (one process per scenario) never see a half-written library. ``./dev`` builds the default
@@ -31,7 +32,11 @@ import uuid
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-BUILD_ROOT = Path(os.environ.get("PIPELINE_MPC_BUILD_DIR", HERE / "_build"))
+# Outside the package on purpose: pipeline/control is hashed into the traffic stage's code
+# fingerprint (pipeline/provenance.py), and build products there would change it.
+BUILD_ROOT = Path(os.environ.get("PIPELINE_MPC_BUILD_DIR") or
+                  Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+                  / "cav-energy-pipeline" / "mpc-native")
 # -ffp-contract=off: no fused multiply-add, so every operation rounds as numpy's does and the
 # compiled backend reproduces the Python one to rounding (the equivalence test needs 1e-6).
 CFLAGS = ["-O2", "-fPIC", "-ffp-contract=off", "-fno-fast-math"]
