@@ -75,12 +75,27 @@ def _parser() -> argparse.ArgumentParser:
         e.add_argument("--scheduler", type=_scheduler,
                        help="address of a dask distributed scheduler, tcp://host:port "
                             "(default: a local cluster)")
+        if name == "energy":
+            e.add_argument("--trajectories", metavar="PATH",
+                           help="speed traces to evaluate: another run's folder, SUMO FCD XML, "
+                                "or CSV/Parquet with time_s, speed_mps (pipeline/energy/sources.py)")
+
+    en = sub.add_parser("energy", help="one-off energy evaluations")
+    esub = en.add_subparsers(dest="energy_cmd", required=True, parser_class=_Parser)
+    ec = esub.add_parser("cycle", help="one trace file (EPA cycle CSV, CSV, Parquet, FCD XML) "
+                                       "through one powertrain")
+    ec.add_argument("file", help="trace file")
+    ec.add_argument("--powertrain", "-p", required=True, help="cv, ev, hev or a declared table")
+    ec.add_argument("--workflow", "-w", help="workflow declaring the powertrain (default: none)")
+    ec.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
 
     f = sub.add_parser("fmus", help="powertrain FMUs")
     fsub = f.add_subparsers(dest="fmu_cmd", required=True, parser_class=_Parser)
     b = fsub.add_parser("build", help="compile vehicle_models/* into fmus/*.fmu and validate")
     b.add_argument("--dest", default="fmus", help="output folder (default: fmus)")
     b.add_argument("--force", action="store_true", help="rebuild even if up to date")
+    b.add_argument("--fmi", choices=("2", "3", "both"), default="both",
+                   help="FMI version(s) to build (default both; FMI 2 builds go to DEST/fmi2)")
     c = fsub.add_parser("capability", help="CV, EV, HEV acceleration capability vs the traffic's (MPC bounds, humans' max)")
     c.add_argument("--dest", default="fmus/capability", help="output folder")
 
@@ -116,15 +131,16 @@ def _probe_scheduler(address: str) -> None:
                          f"(`dask scheduler`) or omit --scheduler for a local cluster") from None
 
 
-def _rows_outcome(out: Path) -> int:
-    """ROWS_FAILED when a stored row is failed (energy) or a scenario had collisions."""
+def _rows_outcome(out: Path, stage: str) -> int:
+    """ROWS_FAILED when a scenario had collisions (traffic, study) or a stored energy row is
+    failed (energy, study); each stage answers for its own datasets."""
     import pyarrow.parquet as pq
 
     from pipeline import store
 
     code = ExitCode.OK
     scen = out / "scenarios.parquet"
-    if scen.exists():
+    if stage in ("traffic", "study") and scen.exists():
         n_coll = sum(c or 0 for c in store.read_table(scen, columns=["collisions"])
                      .column("collisions").to_pylist())
         if n_coll:
@@ -132,7 +148,8 @@ def _rows_outcome(out: Path) -> int:
                   f"results are not trustworthy", file=sys.stderr)
             code = ExitCode.ROWS_FAILED
     fleet = out / "fleet.parquet"
-    if fleet.exists() and "n_failed" in pq.read_schema(fleet).names:
+    energy_stage = stage in ("energy", "study")
+    if energy_stage and fleet.exists() and "n_failed" in pq.read_schema(fleet).names:
         n_failed = sum(store.read_table(fleet, columns=["n_failed"]).column("n_failed")
                        .to_pylist())
         if n_failed:
@@ -158,6 +175,9 @@ def _run(args) -> int:
     elif args.stage == "energy":
         from pipeline.energy.stage import run_energy
 
+        if args.trajectories:
+            _import_trajectories(args.trajectories, wf, out)
+
         fleet = run_energy(wf, out, scheduler=args.scheduler, workers=args.workers,
                            progress=progress, rerun_stale=args.rerun_stale)
         print(f"wrote {out}/energy/ and {out}/fleet.parquet ({len(fleet)} rows)")
@@ -167,7 +187,32 @@ def _run(args) -> int:
         index = run_study(wf, out, scheduler=args.scheduler, workers=args.workers,
                           progress=progress, rerun_stale=args.rerun_stale)
         print(f"report: {index}")
-    return _rows_outcome(out)
+    return _rows_outcome(out, args.stage)
+
+
+def _import_trajectories(path: str, wf: Workflow, out: Path) -> None:
+    """``--trajectories``: bring the traces into ``out`` (checked, reported) before the stage."""
+    from pipeline import store
+    from pipeline.energy import sources
+
+    src = Path(path).expanduser()
+    out = store.resolve_out(out, create=True)
+    with store.output_lock(out):
+        if src.is_dir():
+            n = sources.link_dataset(src, out)
+            print(f"{src}: trajectories dataset, {n} scenario(s)", file=sys.stderr)
+        else:
+            print(sources.import_traces(src, out, wf.road.step_s).line(), file=sys.stderr)
+
+
+def _energy(args) -> int:
+    from pipeline.energy.oneoff import evaluate_file, format_results
+
+    wf = load_workflow(args.workflow, args.overrides)
+    report, results = evaluate_file(Path(args.file), args.powertrain, wf)
+    print(report.line())
+    print(format_results(args.powertrain, results))
+    return ExitCode.OK if all(r.status == "ok" for r in results) else ExitCode.ROWS_FAILED
 
 
 def _plot(args) -> int:
@@ -193,7 +238,8 @@ def _fmus(args) -> int:
     if args.fmu_cmd == "build":
         from pipeline.fmus import build_command
 
-        return build_command(Path(args.dest), args.force)
+        fmi = (2, 3) if args.fmi == "both" else (int(args.fmi),)
+        return build_command(Path(args.dest), args.force, fmi)
     from pipeline.energy.capability import write_capability_map
 
     for p in write_capability_map(Path(args.dest)):
@@ -217,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
             return _plot(args)
         if args.cmd == "fmus":
             return _fmus(args)
+        if args.cmd == "energy":
+            return _energy(args)
         if args.cmd == "report":
             from pipeline import store
             from pipeline.report.report import write_report
