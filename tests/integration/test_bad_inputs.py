@@ -121,7 +121,7 @@ INPUT_CASES = {
     "bad-override-syntax": (lambda t: ["-w", SMOKE, "--set", "duration"], "traffic",
                             r"override 'duration': expected section.key=value"),
     "unknown-powertrain": (lambda t: ["-w", SMOKE, "--set", 'energy.powertrains=["fcev"]'],
-                           "energy", r"'energy.powertrains' = 'fcev' is not allowed"),
+                           "energy", r"'energy.powertrains' names 'fcev', which is neither built in"),
     "mpc-unknown-key": (lambda t: ["-w", SMOKE, "--set", "mpc.horizon=3"], "traffic",
                         r"unknown key 'mpc.horizon'"),
     "mpc-horizon-not-int": (lambda t: ["-w", SMOKE, "--set", "mpc.anticipative.horizon_stages=2.5"],
