@@ -490,11 +490,13 @@ def build_command(dest_dir: Path = Path("fmus"), force: bool = False,
         except (FmuBuildError, ValueError) as exc:
             print(f"FMU build failed: {exc}", file=sys.stderr)
             return ExitCode.INTERNAL
-        print(f"{'FMI 2':<6} {'size_kB':>8}  {'validation':<10} {'reference':<10} fmu")
+        if 3 not in fmi:
+            print(f"{'model':<6} {'size_kB':>8}  {'validation':<10} {'reference':<10} fmu")
         for name, (path, problems, bad) in results.items():
             if problems or bad:
                 status = ExitCode.FMU_CHECK
-            print(f"{name:<6} {path.stat().st_size / 1024:8.1f}  "
+            # "fmi2/<name>": one table, and the FMI 3 rows keep their names
+            print(f"{'fmi2/' + name:<9} {path.stat().st_size / 1024:5.1f}  "
                   f"{'ok' if not problems else 'FAILED':<10} {'ok' if not bad else 'FAILED':<10} "
                   f"{path}")
             for p in problems + ([bad] if bad else []):
