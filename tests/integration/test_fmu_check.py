@@ -113,7 +113,9 @@ def test_fmus_build_detects_and_rebuilds_a_broken_fmu(built, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "fmus", "build", "--dest",
                            str(dest)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == ExitCode.OK, proc.stdout + proc.stderr
-    rows = {line.split()[0]: line.split() for line in proc.stdout.splitlines()[1:]
+    # The FMI 3 table only (an FMI 2 table of the same models follows it).
+    fmi3_lines = proc.stdout.split("FMI 2")[0].splitlines()[1:]
+    rows = {line.split()[0]: line.split() for line in fmi3_lines
             if line.split() and line.split()[0] in fmus.MODELS}
     assert rows["cv"][3] == "rebuilt" and rows["ev"][3] == "ok" and rows["hev"][3] == "ok"
     assert "the FMU does not load" in proc.stdout
