@@ -65,6 +65,8 @@ def synthetic_traces(n_vehicles: int, road_length_m: float = 3650.0, dt_s: float
     data["qp_slack_active"] = np.zeros(n_rows, dtype=bool)
     data["mpc_mode"] = np.full(n_rows, "", dtype=object)
     data["sumo_intervened"] = np.zeros(n_rows, dtype=bool)
+    data["edge_id"] = np.full(n_rows, "road", dtype=object)  # the single-lane road's edge
+    data["lane_index"] = np.zeros(n_rows, dtype=np.int8)
     schema = pa.schema([f for f in TRAJECTORY if f.name != "scenario_id"])
     table = pa.table({f.name: data[f.name] for f in schema}, schema=schema)
     # The traffic stage records step by step, so rows come time-ordered, vehicles interleaved.
