@@ -286,7 +286,7 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
                     for k, a in zip(cidx.tolist(), a_cmd.tolist()):
                         set_acc(names[k], a, dt)
                     commanded[cidx] = a_cmd
-                    step.set_mpc(cav, out.status, out.solve_us, out.iterations, out.slack_active,
+                    step.set_mpc(cav, out.status, out.iterations, out.slack_active,
                                  out.mode, intervened)
                     cav_steps += m
                     fallbacks += int(is_fallback[out.status].sum())
