@@ -74,6 +74,9 @@ def config_keys(wf, stage: str) -> dict[str, Any]:
     return {k: v for k, v in out.items() if k not in EXCLUDED}
 
 
+_NOT_SOURCE_SUFFIXES = {".pyc", ".so", ".o", ".a", ".tmp"}
+
+
 @lru_cache(maxsize=None)
 def source_hash(stage: str) -> str:
     """SHA-256 (16 hex digits) over the stage's source files, in path order."""
@@ -82,7 +85,12 @@ def source_hash(stage: str) -> str:
         p = ROOT / rel
         files = sorted(p.rglob("*")) if p.is_dir() else [p]
         for f in files:
-            if f.is_file() and "__pycache__" not in f.parts and f.suffix != ".pyc":
+            # Sources only: build products (a compiler's cache, .so/.o files) would make results
+            # stale the first time something is compiled, not when the code changes.
+            rel_parts = f.relative_to(ROOT).parts
+            if (f.is_file() and f.suffix not in _NOT_SOURCE_SUFFIXES
+                    and not any(part == "__pycache__" or part.startswith(("_build", "."))
+                                for part in rel_parts)):
                 h.update(str(f.relative_to(ROOT)).encode())
                 h.update(f.read_bytes())
     return h.hexdigest()[:16]
