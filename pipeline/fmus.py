@@ -284,19 +284,24 @@ def build_fmu(name: str, dest_dir: Path = Path("fmus")) -> Path:
         _compile(src, so)
         variables = _variables_from_binary(so)
         md = _model_description(name, token, description, variables)
+        return write_fmu_archive(dest_dir / f"{name}.fmu", name, md, so, PLATFORM, src, digest)
 
-        buf = io.BytesIO()
-        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-            zf.writestr("modelDescription.xml", md)
-            zf.write(so, f"binaries/{PLATFORM}/{name}.so")
-            for f in sorted(src.iterdir()):
-                zf.write(f, f"sources/{f.name}")
-            readme = _model_dir(name) / "readme.md"
-            if readme.exists():
-                zf.write(readme, "documentation/readme.md")
-            zf.writestr(HASH_MEMBER, digest + "\n")
-    out = dest_dir / f"{name}.fmu"
-    tmp_out = dest_dir / f".{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.fmu.tmp"  # unique: parallel builders
+
+def write_fmu_archive(out: Path, name: str, model_description: bytes, so: Path, platform: str,
+                      src: Path, digest: str) -> Path:
+    """Package a compiled model as ``out`` (FMI 2 and FMI 3 share the layout but the platform
+    folder name): description, binary, sources, readme and the build hash, written atomically."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("modelDescription.xml", model_description)
+        zf.write(so, f"binaries/{platform}/{name}.so")
+        for f in sorted(src.iterdir()):
+            zf.write(f, f"sources/{f.name}")
+        readme = _model_dir(name) / "readme.md"
+        if readme.exists():
+            zf.write(readme, "documentation/readme.md")
+        zf.writestr(HASH_MEMBER, digest + "\n")
+    tmp_out = out.parent / f".{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.fmu.tmp"  # unique: parallel builders
     tmp_out.write_bytes(buf.getvalue())
     os.replace(tmp_out, out)  # atomic: a concurrent reader never sees half an FMU
     return out

@@ -22,13 +22,11 @@ reports (``vm_variables()``), and a hash of every input is stored in the FMU so
 from __future__ import annotations
 
 import hashlib
-import io
 import os
 import shutil
 import subprocess
 import tempfile
 import uuid
-import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -142,20 +140,7 @@ def build_fmu(name: str, dest_dir: Path = Path("fmus")) -> Path:
         _compile(src, so)
         variables = _f3._variables_from_binary(so)
         md = _model_description(name, guid, description, variables)
-        buf = io.BytesIO()
-        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-            zf.writestr("modelDescription.xml", md)
-            zf.write(so, f"binaries/{PLATFORM}/{name}.so")
-            for f in sorted(src.iterdir()):
-                zf.write(f, f"sources/{f.name}")
-            readme = _f3._model_dir(name) / "readme.md"
-            if readme.exists():
-                zf.write(readme, "documentation/readme.md")
-            zf.writestr(_f3.HASH_MEMBER, digest + "\n")
-    tmp_out = out.parent / f".{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.fmu.tmp"
-    tmp_out.write_bytes(buf.getvalue())
-    os.replace(tmp_out, out)  # atomic, as for FMI 3
-    return out
+        return _f3.write_fmu_archive(out, name, md, so, PLATFORM, src, digest)
 
 
 def is_stale(name: str, dest_dir: Path = Path("fmus")) -> bool:
