@@ -46,7 +46,7 @@ import numpy as np
 from pipeline.config import Workflow
 from pipeline.traffic import scenario as scn
 from pipeline.traffic.recorder import Recorder
-from pipeline.traffic.sim import INTERVENTION_TOL_MPS2, V2V_ARRIVAL_P, V2V_COPIES, RunResult
+from pipeline.traffic.sim import V2V_ARRIVAL_P, V2V_COPIES, CavSlots, RunResult
 
 # A CAV whose lane ends before its route needs it to have changed lane brakes for the lane end
 # from the distance at which this deceleration stops it (2-3 m/s^2 is firm but comfortable
@@ -108,15 +108,11 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
     index_of = {v: i for i, v in enumerate(names)}
     is_cav = np.asarray(demand.is_cav, dtype=bool)
     n_all = len(names)
-    slot_of = np.full(n_all, -1, np.int64)
-    commanded = np.full(n_all, np.nan)
     front0 = np.zeros(n_all)  # front bumper's lane position at insertion
     min_gap = np.zeros(n_all)
     last_edge = np.full(n_all, -1, np.int64)
     last_lane = np.full(n_all, -1, np.int64)
     lane_changed_at = np.full(n_all, -np.inf)
-    free_slots: list[int] = []
-    next_slot = 0
     depart: dict[str, float] = {}
     arrive: dict[str, float] = {}
     route_len: dict[str, float] = {}
@@ -153,6 +149,7 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
     veh = traci.vehicle
     get_dist, get_spd, get_acc = veh.getDistance, veh.getSpeed, veh.getAcceleration
     get_leader, set_acc = veh.getLeader, veh.setAcceleration
+    slots = CavSlots(n_all, fleet, veh)
 
     def lane_end(vid: str, lane: str) -> float:
         """Where (from the lane's start) the ego must have left ``lane``; inf if it need not."""
@@ -187,10 +184,7 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
             for vid in traci.simulation.getArrivedIDList():
                 arrive[vid] = t
                 k = index_of[vid]
-                if slot_of[k] >= 0:
-                    fleet.stop(int(slot_of[k]))
-                    free_slots.append(int(slot_of[k]))
-                    slot_of[k] = -1
+                slots.release(k)
                 if warmup_end == np.inf:
                     warmup_end = t
             for c in traci.simulation.getCollisions():
@@ -236,18 +230,9 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
                 m = len(cav)
                 if m:
                     cidx = idx[cav]
-                    new = slot_of[cidx] < 0
-                    if new.any():
-                        for k in cidx[new]:
-                            s = free_slots.pop() if free_slots else next_slot
-                            if s == next_slot:
-                                next_slot += 1
-                            slot_of[k] = s
-                            fleet.start(s, names[k])
-                            veh.setSpeedMode(names[k], 0)
-                    prev = commanded[cidx]
-                    had = ~np.isnan(prev)
-                    intervened = had & (np.abs(acc[cav] - np.where(had, prev, 0.0)) > INTERVENTION_TOL_MPS2)
+                    slots.claim_new(cidx, names)
+                    slot_of = slots.slot_of
+                    intervened = slots.intervened(cidx, acc[cav])
                     interventions += int(intervened.sum())
                     lc = lead[cav]
                     hl = lc >= 0
@@ -281,11 +266,7 @@ def run_network_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None =
                     out = fleet.step(t, slot_of[cidx], pos[cav], spd[cav], acc[cav], rear, l_spd,
                                      l_acc, l_slot, v_des, arrived, leader_key=key)
                     ctrl_time += time.perf_counter() - t_f
-                    sc_ = spd[cav]
-                    a_cmd = np.where(sc_ + out.accel_mps2 * dt < 0.0, -sc_ / dt, out.accel_mps2)
-                    for k, a in zip(cidx.tolist(), a_cmd.tolist()):
-                        set_acc(names[k], a, dt)
-                    commanded[cidx] = a_cmd
+                    slots.apply(cidx, names, spd[cav], out.accel_mps2, dt, set_acc)
                     step.set_mpc(cav, out.status, out.iterations, out.slack_active,
                                  out.mode, intervened)
                     cav_steps += m

@@ -67,6 +67,57 @@ class RunResult:
     cav_solve_us: np.ndarray = field(default_factory=lambda: np.zeros(0))  # controller time per CAV step
 
 
+class CavSlots:
+    """Per vehicle index: the MPC fleet slot it owns (-1 = none) and its last command (NaN = none
+    yet). Shared by the single-lane and the network loop, so slot reuse and the intervention
+    rule are one mechanism."""
+
+    def __init__(self, n_vehicles: int, fleet, vehicle_api) -> None:
+        self.slot_of = np.full(n_vehicles, -1, np.int64)
+        self.commanded = np.full(n_vehicles, np.nan)
+        self._free: list[int] = []
+        self._next = 0
+        self._fleet = fleet
+        self._veh = vehicle_api
+
+    def claim_new(self, cidx: np.ndarray, names: list[str]) -> None:
+        """Give the CAVs in ``cidx`` that have none a slot, and hand them over to the MPC."""
+        new = self.slot_of[cidx] < 0
+        if not new.any():
+            return
+        for k in cidx[new]:
+            s = self._free.pop() if self._free else self._next
+            if s == self._next:
+                self._next += 1
+            self.slot_of[k] = s
+            self._fleet.start(s, names[k])
+            self._veh.setSpeedMode(names[k], 0)
+
+    def release(self, k: int) -> None:
+        """Vehicle ``k`` left the network: its slot is stopped and reused."""
+        if self.slot_of[k] >= 0:
+            self._fleet.stop(int(self.slot_of[k]))
+            self._free.append(int(self.slot_of[k]))
+            self.slot_of[k] = -1
+
+    def intervened(self, cidx: np.ndarray, accel_mps2: np.ndarray) -> np.ndarray:
+        """Mask of the CAVs whose last command SUMO did not apply exactly."""
+        prev = self.commanded[cidx]
+        had = ~np.isnan(prev)
+        return had & (np.abs(accel_mps2 - np.where(had, prev, 0.0)) > INTERVENTION_TOL_MPS2)
+
+    def apply(self, cidx: np.ndarray, names: list[str], speed_mps: np.ndarray,
+              accel_mps2: np.ndarray, dt_s: float, set_acc) -> None:
+        """Send the commands (one setter per CAV) and remember them for the intervention check.
+
+        A command that would reverse the car is cut at standstill (SUMO would clamp it anyway
+        and report an intervention that is not one)."""
+        a_cmd = np.where(speed_mps + accel_mps2 * dt_s < 0.0, -speed_mps / dt_s, accel_mps2)
+        for k, a in zip(cidx.tolist(), a_cmd.tolist()):
+            set_acc(names[k], a, dt_s)
+        self.commanded[cidx] = a_cmd
+
+
 def _leaders(n: int) -> np.ndarray:
     """Index (into this step's arrays) of each vehicle's leader, -1 for none.
 
@@ -121,11 +172,6 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
     index_of = {v: i for i, v in enumerate(names)}
     is_cav = np.asarray(demand.is_cav, dtype=bool)
     n_all = len(names)
-    # Per vehicle index: MPC slot (-1 = none), last command (NaN = none yet).
-    slot_of = np.full(n_all, -1, np.int64)
-    commanded = np.full(n_all, np.nan)
-    free_slots: list[int] = []
-    next_slot = 0
     desired_cav = sc.cav_max_speed_mps
     depart: dict[str, float] = {}
     arrive: dict[str, float] = {}
@@ -151,6 +197,7 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
     veh = traci.vehicle
     get_pos, get_spd, get_acc = veh.getLanePosition, veh.getSpeed, veh.getAcceleration
     set_acc = veh.setAcceleration
+    slots = CavSlots(n_all, fleet, veh)
     try:
         while True:
             traci.simulationStep()
@@ -163,10 +210,7 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
             for vid in traci.simulation.getArrivedIDList():
                 arrive[vid] = t
                 k = index_of[vid]
-                if slot_of[k] >= 0:
-                    fleet.stop(int(slot_of[k]))
-                    free_slots.append(int(slot_of[k]))
-                    slot_of[k] = -1
+                slots.release(k)
                 if warmup_end == np.inf:
                     warmup_end = t
             for c in traci.simulation.getCollisions():
@@ -198,19 +242,9 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
                 m = len(cav)
                 if m:
                     cidx = idx[cav]
-                    new = slot_of[cidx] < 0
-                    if new.any():
-                        for k in cidx[new]:
-                            s = free_slots.pop() if free_slots else next_slot
-                            if s == next_slot:
-                                next_slot += 1
-                            slot_of[k] = s
-                            fleet.start(s, names[k])
-                            veh.setSpeedMode(names[k], 0)
-                    # A command from the last step that SUMO did not apply exactly.
-                    prev = commanded[cidx]
-                    had = ~np.isnan(prev)
-                    intervened = had & (np.abs(acc[cav] - np.where(had, prev, 0.0)) > INTERVENTION_TOL_MPS2)
+                    slots.claim_new(cidx, names)
+                    slot_of = slots.slot_of
+                    intervened = slots.intervened(cidx, acc[cav])
                     interventions += int(intervened.sum())
                     lc = lead[cav]
                     hl = lc >= 0
@@ -223,13 +257,7 @@ def run_scenario(wf: Workflow, sc: scn.Scenario, work_dir: Path | None = None,
                                      spd[lc0], acc[lc0], leader_slot,
                                      np.full(m, desired_cav), arrived)
                     ctrl_time += time.perf_counter() - t_f
-                    # A command that would reverse the car is cut at standstill (SUMO would
-                    # clamp it anyway and report an intervention that is not one).
-                    sc_ = spd[cav]
-                    a_cmd = np.where(sc_ + out.accel_mps2 * dt < 0.0, -sc_ / dt, out.accel_mps2)
-                    for k, a in zip(cidx.tolist(), a_cmd.tolist()):
-                        set_acc(names[k], a, dt)
-                    commanded[cidx] = a_cmd
+                    slots.apply(cidx, names, spd[cav], out.accel_mps2, dt, set_acc)
                     step.set_mpc(cav, out.status, out.iterations, out.slack_active, out.mode,
                                  intervened)
                     solve_us.append(out.solve_us.copy())
