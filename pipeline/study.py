@@ -5,14 +5,25 @@ kinetic-energy effect into the savings. For every (flow, penetration > 0, seed, 
 CAVs' desired (maximum) speed is tuned until the fleet's mean control-volume travel time is
 within ``normalisation.tolerance`` of the all-human run at the same flow and seed.
 
-Search. Travel time through a fixed distance scales roughly like 1 / speed, so the first step
-from the default speed v0 with relative travel-time change c0 is ``v1 = v0 (1 + c0)``; later
-steps are secant steps on (speed, change), limited to twice the current relative change (at most
-15 %) because travel times are noisy, and regula falsi once the root is bracketed, all clipped
-to ``[speed_min_mps, speed_max_mps]``. The search stops early when two trials show that the
-fleet's travel time does not respond to the CAV speed (on one lane at mid penetrations the CAVs
-are held by slower humans ahead: measured +5.2 % at both 24.6 and 25.9 m/s at 30 % CAVs,
-2000 veh/h), and says so. Each iteration runs every unconverged scenario of the
+Search. The knee speed ``v_k`` is the all-human reference's space-mean speed in the control
+volume (its ``mean_speed_mps``): a fleet that all drove freely at ``v_k`` would take exactly the
+reference's mean travel time. On one lane the fleet's travel time hardly responds to a CAV speed
+above the platoon speed set by the slower humans, and responds like 1 / speed below it, so:
+
+* the first trial is at the default speed v0, except at 100 % CAVs, where the fleet *is* the
+  CAVs and ``v_k`` is the predicted answer (measured, 600 s at 500 / 1250 / 2000 veh/h: the
+  accepted speeds were within 0.5 % of ``v_k``);
+* a fleet too fast above the knee jumps to ``v_k`` next (before: steps of ``v (1 + c)`` chased
+  the flat part: 4 trials at 80-90 % CAVs, and at 50-70 % the search stopped unconverged);
+* otherwise a step from speed v with relative travel-time change c is ``v (1 + c)``, later
+  steps secant steps on (speed, change), limited to twice the current relative change (at most
+  15 %) because travel times are noisy, and regula falsi once the root is bracketed, all
+  clipped to ``[speed_min_mps, speed_max_mps]``.
+
+The search stops early when two trials on the same side of the knee show that the fleet's
+travel time does not respond to the CAV speed (on one lane at mid penetrations the CAVs are held
+by slower humans ahead: measured +5.2 % at both 24.6 and 25.9 m/s at 30 % CAVs, 2000 veh/h),
+and says so. Each iteration runs every unconverged scenario of the
 grid as one parallel batch. Every trial run is kept in ``DIR/normalisation/`` (its own
 trajectories and scenario rows), so an interrupted search resumes from the trials already run;
 the accepted trial of each grid point is then copied into the main dataset under its grid
@@ -52,11 +63,16 @@ MAX_STEP = 0.15  # largest relative speed change per unbracketed search step
 INSENSITIVE_SHARE = 0.2
 
 
-def _insensitive(history: list[tuple[float, float]]) -> bool:
-    """Whether the last two trials show travel time not responding to the CAV speed."""
+def _insensitive(history: list[tuple[float, float]], knee_mps: float = 0.0) -> bool:
+    """Whether the last two trials show travel time not responding to the CAV speed.
+
+    A pair across the knee says nothing about the response on either side (flat above,
+    ~1 / speed below), so only a pair on one side counts."""
     if len(history) < 2:
         return False
     (v0, c0), (v1, c1) = history[-2], history[-1]
+    if (v0 > knee_mps) != (v1 > knee_mps):
+        return False
     predicted = abs((1.0 + c0) * (v0 / v1 - 1.0))  # T ~ 1 / v
     return predicted > 0 and abs(c1 - c0) < INSENSITIVE_SHARE * predicted
 
@@ -70,11 +86,17 @@ class Trial(Scenario):
         return f"{super().scenario_id}_v{self.cav_max_speed_mps:.3f}"
 
 
-def _next_speed(history: list[tuple[float, float]], lo: float, hi: float) -> float:
+def _next_speed(history: list[tuple[float, float]], lo: float, hi: float,
+                knee_mps: float | None = None) -> float:
     """Next candidate speed from (speed, travel-time change) pairs; see module docstring."""
     v, c = history[-1]
     below = [(vi, ci) for vi, ci in history if ci < 0]  # too fast
     above = [(vi, ci) for vi, ci in history if ci > 0]  # too slow
+    if (knee_mps is not None and math.isfinite(knee_mps) and c < 0 and not above
+            and all(vi > knee_mps + 1e-3 for vi, _ in history)):
+        # Too fast and the knee not tried yet: go there (a model step, not a noisy secant, so
+        # no trust region; it brackets the root unless the fleet is too fast even there).
+        return float(min(max(knee_mps, lo), hi))
     if below and above:
         # Bracketed: interpolate between the closest pair on each side (regula falsi),
         # guarded to stay strictly inside the bracket.
@@ -96,6 +118,13 @@ def _next_speed(history: list[tuple[float, float]], lo: float, hi: float) -> flo
         limit = v * min(MAX_STEP, max(2.0 * abs(c), 0.01))
         nxt = min(max(nxt, v - limit), v + limit)
     return float(min(max(nxt, lo), hi))
+
+
+def _first_speed(sc: Scenario, knee_mps: float, n) -> float:
+    """The first trial's CAV speed: the default, or the knee at 100 % CAVs (module docstring)."""
+    if sc.penetration >= 1.0 and math.isfinite(knee_mps):
+        return float(min(max(knee_mps, n.speed_min_mps), n.speed_max_mps))
+    return sc.cav_max_speed_mps
 
 
 def _copy_accepted(wf: Workflow, search_dir: Path, out_dir: Path, trial: Trial,
@@ -126,10 +155,11 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                                           progress=progress, scheduler=scheduler,
                                           rerun_stale=rerun_stale)
     t_ref = {(r.flow_vph, r.seed): r.mean_travel_time_s for r in ref_table.itertuples()}
+    knee = {(r.flow_vph, r.seed): r.mean_speed_mps for r in ref_table.itertuples()}
     search_dir = out_dir / "normalisation"
     history: dict[str, list[tuple[float, float]]] = {sc.scenario_id: [] for sc in cav}
     trials: dict[str, list[Trial]] = {sc.scenario_id: [] for sc in cav}
-    speed = {sc.scenario_id: sc.cav_max_speed_mps for sc in cav}
+    speed = {sc.scenario_id: _first_speed(sc, knee[(sc.flow_vph, sc.seed)], n) for sc in cav}
     # Always replay the search: trials already run are read back from search_dir (so a resumed
     # study repeats the same deterministic sequence of speeds without re-simulating).
     active = list(cav)
@@ -156,9 +186,10 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                 # No vehicle crossed the control volume in the window (or none in the
                 # reference): nothing to normalise against; a NaN speed must not be tried.
                 continue
-            if abs(change) <= n.tolerance or _insensitive(history[sid]):
+            v_k = knee[(sc.flow_vph, sc.seed)]
+            if abs(change) <= n.tolerance or _insensitive(history[sid], v_k):
                 continue
-            nxt = _next_speed(history[sid], n.speed_min_mps, n.speed_max_mps)
+            nxt = _next_speed(history[sid], n.speed_min_mps, n.speed_max_mps, v_k)
             if any(abs(nxt - v) < 1e-3 for v, _ in history[sid]):
                 continue  # pinned at a bound or no progress possible: stop searching
             speed[sid] = nxt
@@ -176,7 +207,7 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                     "measured window, here or in the all-human reference): not normalised")
         elif ok:
             note = ""
-        elif _insensitive(history[sid]):
+        elif _insensitive(history[sid], knee[(sc.flow_vph, sc.seed)]):
             note = (f"closest {best_c:+.1%} after {len(history[sid])} trial(s); the fleet's "
                     "travel time does not respond to the CAV speed (CAVs held by slower "
                     "vehicles ahead on the single lane)")

@@ -15,6 +15,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -252,6 +253,21 @@ def run_traffic(wf: Workflow, out_dir: Path, workers: int | None = None,
         return _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_stale)
 
 
+# CPU per simulated hour relative to an all-human run, MPC CAVs by penetration: measured with
+# benchmarks/bench_paper_grid.py at 2000 veh/h (8 CPU-s per hour all-human; the QP needs ~15
+# iterations behind humans, ~1 in all-MPC traffic). SUMO's ACC / CACC cost about what humans do.
+_MPC_COST_PEN = (0.0, 0.1, 0.3, 0.5, 0.7, 0.8, 0.9, 1.0)
+_MPC_COST_REL = (1.0, 2.9, 5.0, 7.4, 8.6, 9.0, 8.1, 4.1)
+
+
+def expected_cost(sc: Scenario) -> float:
+    """A scenario's rough relative cost, for scheduling only (vehicle count ~ flow)."""
+    rel = 1.0
+    if sc.cav_controller == "mpc":
+        rel = float(np.interp(sc.penetration, _MPC_COST_PEN, _MPC_COST_REL))
+    return sc.flow_vph * rel
+
+
 def _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_stale):
     grid = scenarios if scenarios is not None else scenarios_of(wf)
     todo, stored = plan(wf, out_dir, grid, rerun_stale)  # before anything is written
@@ -272,6 +288,10 @@ def _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_sta
 
     workers = workers or wf.study.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(todo) or 1))
+    # Longest first, so that no costly scenario is left running alone on one core at the end
+    # of a batch (each normalisation iteration is a batch). Only the order changes: every
+    # scenario is independent and deterministic, so results are the same.
+    todo = sorted(todo, key=expected_cost, reverse=True)
     t0 = time.perf_counter()
     done = 0
     if todo and scheduler:

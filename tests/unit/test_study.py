@@ -43,3 +43,49 @@ def test_search_recognises_a_travel_time_that_ignores_the_cav_speed():
     # a response close to 1/v scaling is sensitive
     assert not _insensitive([(24.587, 0.05), (25.865, 0.0)])
     assert not _insensitive([(24.587, 0.05)])
+
+
+def test_too_fast_above_the_knee_jumps_to_the_knee():
+    # 1250 veh/h, 80 % MPC, 600 s (measured): -8.4 % at the default 24.59 m/s; the reference's
+    # space-mean speed is 20.85 m/s. Without the knee the next trial was 24.59 * 0.916 = 22.52.
+    assert _next_speed([(24.587, -0.084)], 10, 40, knee_mps=20.85) == 20.85
+    # the knee is a bound too
+    assert _next_speed([(24.587, -0.084)], 21.0, 40, knee_mps=20.85) == 21.0
+    # too slow: no knee (it is below), the usual 1/v step upwards
+    assert abs(_next_speed([(24.0, 0.02)], 10, 40, knee_mps=20.85) - 24.48) < 1e-9
+    # knee already tried and still too fast: the usual step on from there
+    assert abs(_next_speed([(24.587, -0.08), (20.85, -0.03)], 10, 40, knee_mps=20.85)
+               - 20.85 * 0.94) < 1e-9
+
+
+def test_first_trial_at_full_penetration_is_the_knee():
+    from pipeline.config import NormalisationConfig
+    from pipeline.study import _first_speed
+
+    n = NormalisationConfig()
+    assert _first_speed(Scenario(2000.0, 1.0, 1, "mpc", 24.5872), 20.44, n) == 20.44
+    assert _first_speed(Scenario(2000.0, 0.9, 1, "mpc", 24.5872), 20.44, n) == 24.5872
+    assert _first_speed(Scenario(2000.0, 1.0, 1, "mpc", 24.5872), 3.0, n) == n.speed_min_mps
+
+
+def test_a_pair_across_the_knee_is_not_called_insensitive():
+    from pipeline.study import _insensitive
+
+    # -5.0 % at 24.59 then -3.0 % at the knee 20.85: a weak response across the flat part is
+    # not evidence that the CAV speed does not govern the travel time below the knee
+    pair = [(24.587, -0.05), (20.85, -0.03)]
+    assert _insensitive(pair)  # without a knee the 1/v rule calls it insensitive
+    assert not _insensitive(pair, knee_mps=20.85 + 1e-4)
+
+
+def test_traffic_batches_start_with_the_costliest_scenarios():
+    from pipeline.traffic.stage import expected_cost
+
+    grid = [Scenario(500.0, 0.0, 1, "none", 24.6), Scenario(2000.0, 0.7, 1, "mpc", 24.6),
+            Scenario(2000.0, 0.7, 1, "acc", 24.6), Scenario(1000.0, 0.7, 1, "mpc", 24.6),
+            Scenario(2000.0, 1.0, 1, "mpc", 24.6)]
+    order = [sc.scenario_id for sc in sorted(grid, key=expected_cost, reverse=True)]
+    # measured CPU per simulated hour at 2000 veh/h: MPC 70 % 69 s, MPC 100 % 33 s, ACC ~9 s;
+    # half the flow, half the vehicles
+    assert order == ["f2000_p070_s1_mpc", "f1000_p070_s1_mpc", "f2000_p100_s1_mpc",
+                     "f2000_p070_s1_acc", "f0500_p000_s1_human"]
