@@ -152,6 +152,12 @@ class NormalisationConfig:
     max_iterations: int = _f(6, lo=1, hi=30)
     speed_min_mps: float = _f(15.0, lo=1.0, hi=45.0)
     speed_max_mps: float = _f(33.0, lo=1.0, hi=45.0)
+    # From this CAV share on, the search starts at the knee (the all-human reference's space-mean
+    # speed) instead of the default speed: there the CAVs set the platoon speeds. Measured on
+    # the paper's grid (600 s, 500 / 1250 / 2000 veh/h, MPC / ACC / CACC): at >= 50 % CAVs the
+    # knee was within +-2 % at 39 of 45 points (pipeline/study.py has the search).
+    knee_first_penetration: float = _f(0.5, lo=0.0, hi=1.0,
+                                       doc="CAV share from which the search starts at the knee")
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,12 @@ volume (its ``mean_speed_mps``): a fleet that all drove freely at ``v_k`` would 
 reference's mean travel time. On one lane the fleet's travel time hardly responds to a CAV speed
 above the platoon speed set by the slower humans, and responds like 1 / speed below it, so:
 
-* the first trial is at the default speed v0, except at 100 % CAVs, where the fleet *is* the
-  CAVs and ``v_k`` is the predicted answer (measured, 600 s at 500 / 1250 / 2000 veh/h: the
-  accepted speeds were within 0.5 % of ``v_k``);
+* the first trial is at the default speed v0 below ``normalisation.knee_first_penetration``
+  (default 50 %) CAVs, where the humans set most platoon speeds and v0 mostly meets the
+  tolerance at once; from it on the first trial is at ``v_k``: at 100 % the fleet *is* the
+  CAVs and ``v_k`` the predicted answer, and measured on the paper's grid (600 s at 500 / 1250
+  / 2000 veh/h, MPC / ACC / CACC, seed 1) ``v_k`` met the +-2 % at 39 of the 45 points with
+  >= 50 % CAVs (misses: MPC at 2000 veh/h and 60-70 %, up to +6.3 %);
 * a fleet too fast above the knee jumps to ``v_k`` next (before: steps of ``v (1 + c)`` chased
   the flat part: 4 trials at 80-90 % CAVs, and at 50-70 % the search stopped unconverged);
 * otherwise a step from speed v with relative travel-time change c is ``v (1 + c)``, later
@@ -121,8 +124,9 @@ def _next_speed(history: list[tuple[float, float]], lo: float, hi: float,
 
 
 def _first_speed(sc: Scenario, knee_mps: float, n) -> float:
-    """The first trial's CAV speed: the default, or the knee at 100 % CAVs (module docstring)."""
-    if sc.penetration >= 1.0 and math.isfinite(knee_mps):
+    """The first trial's CAV speed: the default, or the knee at high CAV shares (module
+    docstring)."""
+    if sc.penetration >= n.knee_first_penetration and math.isfinite(knee_mps):
         return float(min(max(knee_mps, n.speed_min_mps), n.speed_max_mps))
     return sc.cav_max_speed_mps
 

@@ -58,13 +58,14 @@ def test_too_fast_above_the_knee_jumps_to_the_knee():
                - 20.85 * 0.94) < 1e-9
 
 
-def test_first_trial_at_full_penetration_is_the_knee():
+def test_first_trial_from_half_penetration_is_the_knee():
     from pipeline.config import NormalisationConfig
     from pipeline.study import _first_speed
 
     n = NormalisationConfig()
     assert _first_speed(Scenario(2000.0, 1.0, 1, "mpc", 24.5872), 20.44, n) == 20.44
-    assert _first_speed(Scenario(2000.0, 0.9, 1, "mpc", 24.5872), 20.44, n) == 24.5872
+    assert _first_speed(Scenario(2000.0, 0.5, 1, "mpc", 24.5872), 20.44, n) == 20.44
+    assert _first_speed(Scenario(2000.0, 0.4, 1, "mpc", 24.5872), 20.44, n) == 24.5872
     assert _first_speed(Scenario(2000.0, 1.0, 1, "mpc", 24.5872), 3.0, n) == n.speed_min_mps
 
 
