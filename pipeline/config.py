@@ -155,7 +155,7 @@ class NormalisationConfig:
     # From this CAV share on, the search starts at the knee (the all-human reference's space-mean
     # speed) instead of the default speed: there the CAVs set the platoon speeds. Measured on
     # the paper's grid (600 s, 500 / 1250 / 2000 veh/h, MPC / ACC / CACC): at >= 50 % CAVs the
-    # knee was within +-2 % at 39 of 45 points (pipeline/study.py has the search).
+    # knee was within +-2 % at 51 of the 54 points (pipeline/study.py has the search).
     knee_first_penetration: float = _f(0.5, lo=0.0, hi=1.0,
                                        doc="CAV share from which the search starts at the knee")
 

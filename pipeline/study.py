@@ -14,8 +14,8 @@ above the platoon speed set by the slower humans, and responds like 1 / speed be
   (default 50 %) CAVs, where the humans set most platoon speeds and v0 mostly meets the
   tolerance at once; from it on the first trial is at ``v_k``: at 100 % the fleet *is* the
   CAVs and ``v_k`` the predicted answer, and measured on the paper's grid (600 s at 500 / 1250
-  / 2000 veh/h, MPC / ACC / CACC, seed 1) ``v_k`` met the +-2 % at 39 of the 45 points with
-  >= 50 % CAVs (misses: MPC at 2000 veh/h and 60-70 %, up to +6.3 %);
+  / 2000 veh/h, MPC / ACC / CACC, seed 1) ``v_k`` met the +-2 % at 51 of the 54 points with
+  >= 50 % CAVs (misses: MPC at 2000 veh/h and 50-70 %, +2.9 to +6.9 %);
 * a fleet too fast above the knee jumps to ``v_k`` next (before: steps of ``v (1 + c)`` chased
   the flat part: 4 trials at 80-90 % CAVs, and at 50-70 % the search stopped unconverged);
 * otherwise a step from speed v with relative travel-time change c is ``v (1 + c)``, later
