@@ -14,11 +14,18 @@ scenario and energy worker processes). From the outputs: traffic runs per normal
 (by controller), how many points converged, collisions and SUMO interventions summed over every
 traffic run made (trials included), the largest MPC fallback share, the energy rows' statuses.
 
-Extrapolation to the whole grid (printed with the total): the measured wall time times
-(sum of the paper's flows / sum of the measured flows) x (3 seeds / measured seeds). With every
-flow measured only the seed factor is left (seeds cost the same on average); a slice of fewer
-flows assumes cost proportional to flow, which is on the safe side (lower flows travel faster,
-and their CAVs meet fewer leaders).
+Extrapolation to the whole grid (printed with the total):
+
+* seeds: x (3 / measured seeds); seeds cost the same on average;
+* flows not measured, traffic stage: each flow's traffic cost is the sum of its runs' process
+  wall times (``wall_time_s`` of every reference, trial and grid run), interpolated linearly in
+  flow between measured flows, and proportional to flow outside them (measured 600 s runs cost
+  more than proportionally at higher flow: 6 s per trial at 500 veh/h, 37 s at 2000 veh/h, 60 %
+  MPC; so proportional is on the safe side below the lowest measured flow); the measured stage
+  wall time is scaled by (interpolated sum over the paper's flows / measured sum);
+* flows not measured, energy and report: proportional to flow (vehicles ~ flow);
+* ``--duration`` below 3600 s: x (3600 / duration) for everything, an overestimate (warm-up and
+  process start-up do not grow with the measured time).
 
 Usage: python benchmarks/bench_paper_study.py [--flows 500,...,2000] [--seeds 1]
        [--duration 3600] [--workers 2] [--out DIR (kept; default a temporary folder)]
@@ -35,6 +42,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 PAPER_FLOWS = [500, 750, 1000, 1250, 1500, 1750, 2000]
@@ -54,12 +62,14 @@ def _timed(cmd: list[str]) -> tuple[float, float, int]:
 
 
 def _traffic_runs(out: Path) -> pd.DataFrame:
-    """Every traffic run the study made: the dataset's scenarios and every normalisation trial."""
-    parts = [pd.read_parquet(out / "scenarios.parquet")]
+    """Every traffic run the study made, once each: with normalisation the all-human references
+    and every trial (the dataset's CAV scenarios are copies of accepted trials)."""
+    grid = pd.read_parquet(out / "scenarios.parquet")
     trials = out / "normalisation" / "scenarios.parquet"
-    if trials.exists():
-        parts.append(pd.read_parquet(trials))
-    return pd.concat(parts, ignore_index=True)
+    if not trials.exists():
+        return grid
+    return pd.concat([grid[grid["penetration"] == 0], pd.read_parquet(trials)],
+                     ignore_index=True)
 
 
 def main() -> None:
@@ -110,16 +120,31 @@ def main() -> None:
     print("energy rows: " + ", ".join(f"{k} {v}" for k, v in
                                       energy["status"].str.split(":").str[0].value_counts().items()))
 
-    scale = sum(PAPER_FLOWS) / sum(flows) * PAPER_SEEDS / len(seeds) * 3600.0 / a.duration
+    per_flow = runs.groupby("flow_vph")["wall_time_s"].sum()
+    knots = sorted(per_flow.index)
+    cost = [float(per_flow[f]) for f in knots]
+
+    def traffic_cost(f: float) -> float:
+        if f < knots[0] or f > knots[-1]:
+            edge = knots[0] if f < knots[0] else knots[-1]
+            return float(per_flow[edge]) * f / edge
+        return float(np.interp(f, knots, cost))
+
+    flow_traffic = sum(traffic_cost(f) for f in PAPER_FLOWS) / sum(cost)
+    flow_energy = sum(PAPER_FLOWS) / sum(flows)
+    common_scale = PAPER_SEEDS / len(seeds) * 3600.0 / a.duration
     how = []
     if sorted(flows) != PAPER_FLOWS:
-        how.append(f"flows: cost proportional to flow (x{sum(PAPER_FLOWS) / sum(flows):.3f})")
+        how.append(f"flows: traffic x{flow_traffic:.3f} (interpolated per-flow cost: "
+                   + ", ".join(f"{f:.0f}: {c / 60:.1f} min" for f, c in zip(knots, cost))
+                   + f"), energy x{flow_energy:.3f} (vehicles ~ flow)")
     if len(seeds) != PAPER_SEEDS:
         how.append(f"seeds: x{PAPER_SEEDS / len(seeds):.0f}")
     if a.duration != 3600.0:
         how.append(f"duration: x{3600.0 / a.duration:.1f} (warm-up and start-up scaled too: "
                    "an overestimate)")
-    grid_h = wall * scale / 3600
+    grid_h = (stages["traffic"][0] * flow_traffic
+              + stages["energy + report"][0] * flow_energy) * common_scale / 3600
     print(f"measured slice: {wall / 60:.1f} min wall, {cpu / 3600:.2f} CPU-h")
     print(f"paper grid, all stages: {grid_h:.2f} h wall on {a.workers} workers "
           f"(extrapolated: {'; '.join(how) or 'none, the whole grid was run'}; target <= "

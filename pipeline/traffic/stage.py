@@ -66,6 +66,21 @@ def vehicles_table(scenario_id: str, run) -> pa.Table:
         "cv_start_m": [c[1] for c in cv], "cv_end_m": [c[2] for c in cv]}, schema=VEHICLES)
 
 
+def _preload_for_workers(todo: list[Scenario]) -> None:
+    """Import what every scenario process imports, here, before the pool forks its processes.
+
+    Each scenario runs in a fresh forked process, which then skips these imports (measured
+    0.33 CPU-s per scenario process: libsumo's library, the loop, the MPC; the paper grid
+    starts about 900). Importing libsumo starts no simulation, so each child still holds its
+    own."""
+    import libsumo  # noqa: F401
+
+    from pipeline.traffic import sim  # noqa: F401
+
+    if any(sc.cav_controller == "mpc" and sc.penetration > 0 for sc in todo):
+        from pipeline.control import mpc  # noqa: F401
+
+
 def run_one(wf: Workflow, sc: Scenario, out_dir: Path) -> dict:
     """Run one scenario and write its trajectory partition, then its scenario row."""
     from pipeline.traffic.sim import run_scenario
@@ -309,6 +324,7 @@ def _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_sta
                          f"{row['supported_flow_vph']:.0f} veh/h supported, "
                          f"collisions {row['collisions']}, {row['wall_time_s']:.1f} s")
     elif todo:
+        _preload_for_workers(todo)
         # max_tasks_per_child=1: a fresh process (and libsumo instance) per scenario.
         with ProcessPoolExecutor(max_workers=workers, max_tasks_per_child=1) as pool:
             futures = {pool.submit(run_one, wf, sc, out_dir): sc for sc in todo}
