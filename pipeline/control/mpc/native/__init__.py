@@ -54,6 +54,8 @@ def _load(path) -> ctypes.CDLL:
         lib.mpc_fleet_stop.argtypes = [c_void_p, c_int32]
         lib.mpc_fleet_free.restype = None
         lib.mpc_fleet_free.argtypes = [c_void_p]
+        lib.mpc_fleet_fast_kkt.restype = ctypes.c_int
+        lib.mpc_fleet_fast_kkt.argtypes = []
         lib.mpc_fleet_step.restype = ctypes.c_int
         lib.mpc_fleet_step.argtypes = [c_void_p, c_double, c_int32] + [c_void_p] * 17
         _LIBS[str(path)] = lib
@@ -111,6 +113,11 @@ class NativeFleet:
         ptr, self._ptr = getattr(self, "_ptr", None), None
         if ptr:
             self._lib.mpc_fleet_free(ptr)
+
+    def fast_kkt_solvers(self) -> int:
+        """How many of the four OSQP solvers run the straight-line KKT solve (kkt_codegen.py;
+        4 expected: fewer means a factor pattern differed and the generic solve is used)."""
+        return int(self._lib.mpc_fleet_fast_kkt())
 
     def start(self, slot: int, vehicle_id: str) -> None:
         if self._lib.mpc_fleet_start(self._ptr, int(slot)) != 0:

@@ -32,6 +32,8 @@ import tempfile
 import uuid
 from pathlib import Path
 
+from pipeline.control.mpc.native import kkt_codegen
+
 HERE = Path(__file__).resolve().parent
 # Outside the package on purpose: pipeline/control is hashed into the traffic stage's code
 # fingerprint (pipeline/provenance.py), and build products there would change it.
@@ -206,9 +208,13 @@ def _build(settings) -> Path:
             _generate(settings, gen)
         except Exception as exc:  # noqa: BLE001 - codegen failure = backend unavailable
             raise BuildError(f"OSQP codegen failed: {exc}") from exc
+        try:  # straight-line KKT solves for the generated patterns (kkt_codegen.py)
+            kkt = kkt_codegen.write(gen, PREFIXES)
+        except ValueError as exc:
+            raise BuildError(f"KKT solve generation failed: {exc}") from exc
         h = hashlib.sha256()
         _hash_files(h, sorted(gen.glob("*workspace.*")), strip_comments=True)
-        _hash_files(h, [HERE / "mpc_fleet.c", HERE / "mpc_fleet.h"])
+        _hash_files(h, [HERE / "mpc_fleet.c", HERE / "mpc_fleet.h", kkt])
         _hash_osqp(h)
         h.update(" ".join([cc, *CFLAGS]).encode())
         h.update(_target_id(cc).encode())
@@ -222,7 +228,8 @@ def _build(settings) -> Path:
                "-I", str(src / "inc" / "private")]
         out = gen / "fleet.so"
         _run([cc, *CFLAGS, "-shared", *inc, str(HERE / "mpc_fleet.c"),
-              *[str(gen / f"{p}workspace.c") for p in PREFIXES], *map(str, objs), "-o", str(out),
+              *[str(gen / f"{p}workspace.c") for p in PREFIXES], str(kkt), *map(str, objs),
+              "-o", str(out),
               "-lm"])
         tmp_final = BUILD_ROOT / f".fleet-{key}-{uuid.uuid4().hex}.so"
         shutil.move(str(out), tmp_final)
