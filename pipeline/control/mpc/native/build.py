@@ -137,11 +137,59 @@ _PATCH_NEW = (b"if(can_check_termination || can_print || can_adapt_rho) "
               b"{ /* pipeline: no residuals at iteration 1 (direct solver) */")
 
 
+# A second change, bit-identical by construction: the infinity norms of the termination checks
+# (``OSQPVectorf_norm_inf``, ``OSQPVectorf_scaled_norm_inf``: 17 % of the fleet's time in a 50 %
+# run after the KKT solves were compiled in) run one compare-and-select chain that the compiler
+# cannot vectorise (NaN semantics). The replacements keep four running maxima. The result is the
+# largest |v_i| (or |S_i v_i|) that compares greater than 0, NaNs ignored as OSQP's ``>`` ignores
+# them; a maximum is exact and independent of the order it is taken in, so the value is the same
+# bit for bit. The originals are renamed (``*_osqp``) and the replacements appended.
+_NORM_FILE = "vector.c"
+_NORM_RENAME = (
+    (b"OSQPFloat OSQPVectorf_norm_inf(const OSQPVectorf* v) {",
+     b"OSQPFloat OSQPVectorf_norm_inf_osqp(const OSQPVectorf* v) {"),
+    (b"OSQPFloat OSQPVectorf_scaled_norm_inf(const OSQPVectorf* S,",
+     b"OSQPFloat OSQPVectorf_scaled_norm_inf_osqp(const OSQPVectorf* S,"),
+)
+_NORM_BODY = "\n".join(
+    f"""
+/* pipeline: four running maxima (build.py, _NORM_FILE) */
+OSQPFloat OSQPVectorf_{name}({args}) {{
+  OSQPInt i, len = v->length;
+  const OSQPFloat *vv = v->values;{sdecl}
+  OSQPFloat m0 = 0.0, m1 = 0.0, m2 = 0.0, m3 = 0.0, a0, a1, a2, a3;
+  for (i = 0; i + 4 <= len; i += 4) {{
+    a0 = c_absval({e.format("i")}); a1 = c_absval({e.format("i + 1")});
+    a2 = c_absval({e.format("i + 2")}); a3 = c_absval({e.format("i + 3")});
+    if (a0 > m0) m0 = a0;
+    if (a1 > m1) m1 = a1;
+    if (a2 > m2) m2 = a2;
+    if (a3 > m3) m3 = a3;
+  }}
+  for (; i < len; i++) {{
+    a0 = c_absval({e.format("i")});
+    if (a0 > m0) m0 = a0;
+  }}
+  if (m1 > m0) m0 = m1;
+  if (m2 > m0) m0 = m2;
+  if (m3 > m0) m0 = m3;
+  return m0;
+}}""" for name, args, sdecl, e in (
+        ("norm_inf", "const OSQPVectorf* v", "", "vv[{}]"),
+        ("scaled_norm_inf", "const OSQPVectorf* S, const OSQPVectorf* v",
+         "\n  const OSQPFloat *Sv = S->values;", "Sv[{0}] * vv[{0}]"))).encode() + b"\n"
+
+
 def _osqp_c_sources() -> dict[str, bytes]:
     """OSQP's embedded C sources (name -> text) as compiled here: patched (see above)."""
     out = {c.name: c.read_bytes() for c in sorted((osqp_sources() / "src").glob("*.c"))}
     if out.get(_PATCH_FILE, b"").count(_PATCH_OLD) == 1:
         out[_PATCH_FILE] = out[_PATCH_FILE].replace(_PATCH_OLD, _PATCH_NEW)
+    text = out.get(_NORM_FILE, b"")
+    if all(text.count(old) == 1 for old, _ in _NORM_RENAME):
+        for old, new in _NORM_RENAME:
+            text = text.replace(old, new)
+        out[_NORM_FILE] = text + _NORM_BODY
     return out
 
 
