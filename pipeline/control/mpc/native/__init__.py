@@ -54,8 +54,9 @@ def _load(path) -> ctypes.CDLL:
         lib.mpc_fleet_stop.argtypes = [c_void_p, c_int32]
         lib.mpc_fleet_free.restype = None
         lib.mpc_fleet_free.argtypes = [c_void_p]
-        lib.mpc_fleet_fast_kkt.restype = ctypes.c_int
-        lib.mpc_fleet_fast_kkt.argtypes = []
+        if hasattr(lib, "mpc_fleet_fast_kkt"):  # absent in libraries built before it (A/B bench)
+            lib.mpc_fleet_fast_kkt.restype = ctypes.c_int
+            lib.mpc_fleet_fast_kkt.argtypes = []
         lib.mpc_fleet_step.restype = ctypes.c_int
         lib.mpc_fleet_step.argtypes = [c_void_p, c_double, c_int32] + [c_void_p] * 17
         _LIBS[str(path)] = lib
@@ -67,13 +68,16 @@ class NativeFleet:
 
     backend = "native"
 
-    def __init__(self, settings: MPCSettings, force_fail_every: int = 0) -> None:
+    def __init__(self, settings: MPCSettings, force_fail_every: int = 0,
+                 library: str | None = None) -> None:
+        """``library``: a prebuilt fleet library to load instead of building one for
+        ``settings`` (benchmarks: an older build for an A/B in one process)."""
         o = settings.osqp
         if o.warm_start != "previous" or settings.naive_rebuild or not o.adaptive_rho_interval:
             raise BuildError("the compiled backend supports OSQP warm_start='previous' with a "
                              "fixed adaptive_rho_interval and no naive rebuild only")
         self.settings = settings
-        self.library = build(settings)
+        self.library = build(settings) if library is None else library
         try:
             self._lib = _load(self.library)
         except OSError as exc:
@@ -117,7 +121,8 @@ class NativeFleet:
     def fast_kkt_solvers(self) -> int:
         """How many of the four OSQP solvers run the straight-line KKT solve (kkt_codegen.py;
         4 expected: fewer means a factor pattern differed and the generic solve is used)."""
-        return int(self._lib.mpc_fleet_fast_kkt())
+        fn = getattr(self._lib, "mpc_fleet_fast_kkt", None)
+        return int(fn()) if fn is not None else 0
 
     def start(self, slot: int, vehicle_id: str) -> None:
         if self._lib.mpc_fleet_start(self._ptr, int(slot)) != 0:

@@ -1,0 +1,76 @@
+"""Compiled MPC fleet: this build against another build, same inputs, one process (issue 13).
+
+Records the fleet's inputs in one real SUMO run per penetration (2000 veh/h, ``--duration`` s
+measured), then replays the recording through a fresh fleet of this build ("new") and a fresh
+fleet loaded from ``--baseline-lib`` ("base", e.g. main's cached ``fleet-*.so``), step by step
+alternately (base, new, base, new, ...), so both see the same machine noise. Prints per
+penetration: CPU seconds (process time) each spent in the fleet calls, per CAV vehicle-step and
+per simulated hour, the ratio base/new, the mean OSQP iterations, and whether the two gave
+bit-identical commands, statuses and iterations (they must, for a change sold as a pure
+speed-up). The controller is ~80 % of a mixed MPC run's CPU, the rest (SUMO, the Python loop,
+recording) is untouched by the fleet library.
+
+Usage: python benchmarks/bench_mpc_native_ab.py --baseline-lib PATH [--duration 300]
+       [--penetrations 0.3,0.5,0.7,0.9] [--flow 2000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from pipeline.config import load_workflow, mpc_settings
+from pipeline.control.mpc.native import NativeFleet
+from pipeline.control.mpc.replay import _IN, _OUT, RecordingFleet
+from pipeline.traffic.scenario import Scenario
+from pipeline.traffic.sim import run_scenario
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--baseline-lib", required=True, help="a fleet-*.so built from another tree")
+    ap.add_argument("--duration", type=float, default=300.0)
+    ap.add_argument("--flow", type=float, default=2000.0)
+    ap.add_argument("--penetrations", default="0.3,0.5,0.7,0.9")
+    a = ap.parse_args()
+    wf = load_workflow(None, [f"study.duration_s={a.duration}"])
+    for pen in (float(p) for p in a.penetrations.split(",")):
+        sc = Scenario(a.flow, pen, 1, "mpc", wf.cav.max_speed_mps)
+        settings = mpc_settings(wf).for_scenario(sc.penetration)  # as the traffic stage runs it
+        rec_fleet = RecordingFleet(NativeFleet(settings))
+        run = run_scenario(wf, sc, fleet=rec_fleet)
+        fleets = {"base": NativeFleet(settings, library=a.baseline_lib),
+                  "new": NativeFleet(settings)}
+        cpu = dict.fromkeys(fleets, 0.0)
+        outs: dict[str, dict[str, list]] = {k: {o: [] for o in _OUT} for k in fleets}
+        for ev in rec_fleet.recording.events:
+            for name, fleet in fleets.items():
+                if ev[0] == "start":
+                    fleet.start(ev[1], ev[2])
+                elif ev[0] == "stop":
+                    fleet.stop(ev[1])
+                else:
+                    args = [ev[2][k] for k in _IN]
+                    c0 = time.process_time()
+                    out = fleet.step(ev[1], *args, leader_key=ev[2].get("leader_key"))
+                    cpu[name] += time.process_time() - c0
+                    for o in _OUT:
+                        outs[name][o].append(np.array(getattr(out, o), copy=True))
+        cat = {k: {o: np.concatenate(v) for o, v in d.items()} for k, d in outs.items()}
+        same = all(np.array_equal(cat["base"][o], cat["new"][o]) for o in _OUT)
+        n = rec_fleet.recording.n_vehicle_steps
+        hours = run.end_s / 3600.0
+        print(f"{100 * pen:3.0f} % MPC ({run.end_s:.0f} s simulated, {n} CAV steps, mean iterations "
+              f"{cat['new']['iterations'].mean():.1f}, collisions {run.collisions}, SUMO "
+              f"interventions {run.sumo_interventions}, fallback steps {run.fallback_steps}): fleet CPU "
+              f"base {cpu['base']:.2f} s ({1e6 * cpu['base'] / n:.1f} us/step, "
+              f"{cpu['base'] / hours:.1f} s per sim h), new {cpu['new']:.2f} s "
+              f"({1e6 * cpu['new'] / n:.1f} us/step, {cpu['new'] / hours:.1f} s per sim h), "
+              f"base/new {cpu['base'] / cpu['new']:.2f}x; outputs bit-identical: {same}; new build "
+              f"straight-line KKT solvers: {fleets['new'].fast_kkt_solvers()}/4", flush=True)
+
+
+if __name__ == "__main__":
+    main()
