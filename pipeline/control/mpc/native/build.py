@@ -138,9 +138,10 @@ _PATCH_NEW = (b"if(can_check_termination || can_print || can_adapt_rho) "
 
 
 # A second change, bit-identical by construction: the infinity norms of the termination checks
-# (``OSQPVectorf_norm_inf``, ``OSQPVectorf_scaled_norm_inf``: 17 % of the fleet's time in a 50 %
+# (``OSQPVectorf_norm_inf``, ``OSQPVectorf_scaled_norm_inf``: about 15 % of the fleet's time in a 50 %
 # run after the KKT solves were compiled in) run one compare-and-select chain that the compiler
-# cannot vectorise (NaN semantics). The replacements keep four running maxima. The result is the
+# cannot vectorise (NaN semantics). The replacements keep independent running maxima (AVX lanes
+# where the target has AVX, else four scalar chains). The result is the
 # largest |v_i| (or |S_i v_i|) that compares greater than 0, NaNs ignored as OSQP's ``>`` ignores
 # them; a maximum is exact and independent of the order it is taken in, so the value is the same
 # bit for bit. The originals are renamed (``*_osqp``) and the replacements appended.
@@ -151,33 +152,56 @@ _NORM_RENAME = (
     (b"OSQPFloat OSQPVectorf_scaled_norm_inf(const OSQPVectorf* S,",
      b"OSQPFloat OSQPVectorf_scaled_norm_inf_osqp(const OSQPVectorf* S,"),
 )
-_NORM_BODY = "\n".join(
-    f"""
-/* pipeline: four running maxima (build.py, _NORM_FILE) */
-OSQPFloat OSQPVectorf_{name}({args}) {{
-  OSQPInt i, len = v->length;
-  const OSQPFloat *vv = v->values;{sdecl}
-  OSQPFloat m0 = 0.0, m1 = 0.0, m2 = 0.0, m3 = 0.0, a0, a1, a2, a3;
-  for (i = 0; i + 4 <= len; i += 4) {{
-    a0 = c_absval({e.format("i")}); a1 = c_absval({e.format("i + 1")});
-    a2 = c_absval({e.format("i + 2")}); a3 = c_absval({e.format("i + 3")});
-    if (a0 > m0) m0 = a0;
-    if (a1 > m1) m1 = a1;
-    if (a2 > m2) m2 = a2;
-    if (a3 > m3) m3 = a3;
-  }}
-  for (; i < len; i++) {{
-    a0 = c_absval({e.format("i")});
-    if (a0 > m0) m0 = a0;
-  }}
-  if (m1 > m0) m0 = m1;
-  if (m2 > m0) m0 = m2;
-  if (m3 > m0) m0 = m3;
+_NORM_BODY = b"""
+/* pipeline: running maxima, AVX where the compiler targets it (build.py, _NORM_FILE). With
+ * a >= 0 or NaN, c_absval's ternary and fabs give the same maximum (-0.0 and +0.0 both fail
+ * "> m" for m >= 0), and _mm256_max_pd(a, m) is "a > m ? a : m" lane by lane (m when a is NaN). */
+#ifdef __AVX__
+#include <immintrin.h>
+#define PIPE_NORM_BODY(ELEM, VEC)                                                              \\
+  OSQPInt i = 0, len = v->length;                                                            \\
+  const OSQPFloat *vv = v->values;                                                           \\
+  const __m256d sign = _mm256_set1_pd(-0.0);                                                 \\
+  __m256d m0 = _mm256_setzero_pd(), m1 = _mm256_setzero_pd();                                \\
+  for (; i + 8 <= len; i += 8) {                                                             \\
+    m0 = _mm256_max_pd(_mm256_andnot_pd(sign, VEC(i)), m0);                                  \\
+    m1 = _mm256_max_pd(_mm256_andnot_pd(sign, VEC(i + 4)), m1);                              \\
+  }                                                                                          \\
+  m0 = _mm256_max_pd(m1, m0);                                                                \\
+  double lanes[4], mx = 0.0, a;                                                              \\
+  _mm256_storeu_pd(lanes, m0);                                                               \\
+  for (int k = 0; k < 4; k++) if (lanes[k] > mx) mx = lanes[k];                              \\
+  for (; i < len; i++) { a = c_absval(ELEM(i)); if (a > mx) mx = a; }                        \\
+  return mx;
+#else
+#define PIPE_NORM_BODY(ELEM, VEC)                                                              \\
+  OSQPInt i = 0, len = v->length;                                                            \\
+  const OSQPFloat *vv = v->values;                                                           \\
+  OSQPFloat m0 = 0.0, m1 = 0.0, m2 = 0.0, m3 = 0.0, a0, a1, a2, a3;                          \\
+  for (; i + 4 <= len; i += 4) {                                                             \\
+    a0 = c_absval(ELEM(i)); a1 = c_absval(ELEM(i + 1));                                      \\
+    a2 = c_absval(ELEM(i + 2)); a3 = c_absval(ELEM(i + 3));                                  \\
+    if (a0 > m0) m0 = a0;                                                                    \\
+    if (a1 > m1) m1 = a1;                                                                    \\
+    if (a2 > m2) m2 = a2;                                                                    \\
+    if (a3 > m3) m3 = a3;                                                                    \\
+  }                                                                                          \\
+  for (; i < len; i++) { a0 = c_absval(ELEM(i)); if (a0 > m0) m0 = a0; }                     \\
+  if (m1 > m0) m0 = m1;                                                                      \\
+  if (m2 > m0) m0 = m2;                                                                      \\
+  if (m3 > m0) m0 = m3;                                                                      \\
   return m0;
-}}""" for name, args, sdecl, e in (
-        ("norm_inf", "const OSQPVectorf* v", "", "vv[{}]"),
-        ("scaled_norm_inf", "const OSQPVectorf* S, const OSQPVectorf* v",
-         "\n  const OSQPFloat *Sv = S->values;", "Sv[{0}] * vv[{0}]"))).encode() + b"\n"
+#endif
+#define PIPE_E1(k) (vv[k])
+#define PIPE_V1(k) _mm256_loadu_pd(vv + (k))
+#define PIPE_E2(k) (Sv[k] * vv[k])
+#define PIPE_V2(k) _mm256_mul_pd(_mm256_loadu_pd(Sv + (k)), _mm256_loadu_pd(vv + (k)))
+OSQPFloat OSQPVectorf_norm_inf(const OSQPVectorf* v) { PIPE_NORM_BODY(PIPE_E1, PIPE_V1) }
+OSQPFloat OSQPVectorf_scaled_norm_inf(const OSQPVectorf* S, const OSQPVectorf* v) {
+  const OSQPFloat *Sv = S->values;
+  PIPE_NORM_BODY(PIPE_E2, PIPE_V2)
+}
+"""
 
 
 def _osqp_c_sources() -> dict[str, bytes]:

@@ -69,6 +69,7 @@ extern int as_kkt_pattern_ok(const qdldl_solver *);
 extern int ch_kkt_pattern_ok(const qdldl_solver *);
 extern int cs_kkt_pattern_ok(const qdldl_solver *);
 static int g_fast_kkt = 0;  /* how many of the four solvers use the straight-line solve */
+static KKTSolveFn g_kkt_fast[4], g_kkt_osqp[4];  /* per solver: straight-line (NULL) / OSQP's */
 
 static double *dup_f(const double *src, OSQPInt len) {
   double *p = (double *)malloc(sizeof(double) * (len > 0 ? len : 1));
@@ -243,6 +244,19 @@ static int g_initialised = 0;
 /* Tests and benchmarks: how many solvers run the straight-line KKT solve (4 = all). */
 int mpc_fleet_fast_kkt(void) { return g_fast_kkt; }
 
+/* Tests: on = 0 puts OSQP's own solve back in all four solvers (process-wide: the solvers are
+ * the library's static workspaces), on = 1 the straight-line ones; returns how many now run the
+ * straight-line solve. Only after a fleet was created (the solvers are captured then). */
+int mpc_fleet_use_fast_kkt(int32_t on) {
+  g_fast_kkt = 0;
+  for (int k = 0; k < 4 && g_initialised; k++) {
+    qdldl_solver *ls = (qdldl_solver *)SOLVERS[k].s->work->linsys_solver;
+    ls->solve = (on && g_kkt_fast[k]) ? g_kkt_fast[k] : g_kkt_osqp[k];
+    g_fast_kkt += ls->solve == g_kkt_fast[k];
+  }
+  return g_fast_kkt;
+}
+
 int mpc_fleet_sizes(int32_t which, int32_t *n, int32_t *m) {
   OSQPSolver *s[4] = {&ah_solver, &as_solver, &ch_solver, &cs_solver};
   if (which < 0 || which > 3) return -1;
@@ -265,7 +279,9 @@ Fleet *mpc_fleet_new(const MPCModeData *anticipative, const MPCModeData *connect
                           cs_kkt_pattern_ok};
     for (int k = 0; k < 4; k++) {
       qdldl_solver *ls = (qdldl_solver *)SOLVERS[k].s->work->linsys_solver;
-      if (ok[k](ls)) { ls->solve = fast[k]; g_fast_kkt++; }
+      g_kkt_osqp[k] = ls->solve;
+      g_kkt_fast[k] = ok[k](ls) ? fast[k] : NULL;
+      if (g_kkt_fast[k]) { ls->solve = fast[k]; g_fast_kkt++; }
     }
     g_initialised = 1;
   }

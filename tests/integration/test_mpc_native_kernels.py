@@ -1,0 +1,100 @@
+"""The compiled fleet's speed-ups of OSQP's kernels change no bit (issue 13, mixed traffic).
+
+* The straight-line KKT solves (``native/kkt_codegen.py``) against OSQP's own solve, in the
+  same library: a replay of a real 50 % run gives identical commands, statuses and iterations.
+* The replaced infinity norms (``build.py``, ``_NORM_FILE``) against OSQP's originals, kept in
+  the library as ``*_osqp``, and against a maximum computed here with numpy, on vectors with
+  NaN, -0.0, infinities and every length 0..40 (the AVX loop's tails).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import sys
+
+import numpy as np
+import pytest
+
+from pipeline.config import load_workflow, mpc_settings
+from pipeline.control.mpc.native import NativeFleet
+from pipeline.control.mpc.replay import RecordingFleet, replay
+from pipeline.traffic.scenario import Scenario
+
+
+@pytest.fixture(scope="module")
+def recording():
+    from pipeline.traffic.sim import run_scenario
+
+    wf = load_workflow(None, ["study.duration_s=10"])
+    settings = mpc_settings(wf)
+    fleet = RecordingFleet(NativeFleet(settings))
+    run = run_scenario(wf, Scenario(2000.0, 0.5, 1, "mpc", wf.cav.max_speed_mps), fleet=fleet)
+    assert run.collisions == 0 and run.sumo_interventions == 0
+    return settings, fleet.recording
+
+
+def test_straight_line_kkt_solves_are_bit_identical_to_osqps(recording):
+    settings, rec = recording
+    fast = NativeFleet(settings)
+    assert fast.fast_kkt_solvers() == 4  # every generated pattern matched the compiled-in one
+    try:
+        out_fast = replay(fast, rec)
+        assert fast.use_fast_kkt(False) == 0
+        out_osqp = replay(NativeFleet(settings), rec)
+    finally:
+        assert fast.use_fast_kkt(True) == 4
+    assert rec.n_vehicle_steps >= 10_000 and out_fast["iterations"].sum() > 100_000
+    for key in ("accel_mps2", "status", "mode", "iterations", "slack_active"):
+        np.testing.assert_array_equal(out_fast[key], out_osqp[key], err_msg=key)
+
+
+class _Vec(ctypes.Structure):  # OSQPVectorf_ (algebra_impl.h): values, length (OSQPInt = int)
+    _fields_ = [("values", ctypes.POINTER(ctypes.c_double)), ("length", ctypes.c_int)]
+
+
+def _vec(a: np.ndarray) -> _Vec:
+    return _Vec(a.ctypes.data_as(ctypes.POINTER(ctypes.c_double)), len(a))
+
+
+def test_norm_patch_applies_to_the_pinned_osqp():
+    import pipeline.control.mpc.native  # noqa: F401 - the package shadows its build module
+    build = sys.modules["pipeline.control.mpc.native.build"]
+    text = build._osqp_c_sources()[build._NORM_FILE]
+    assert text.endswith(build._NORM_BODY)
+    for old, new in build._NORM_RENAME:  # the original renamed; the signature left is ours
+        assert text.count(new) == 1 and text.count(old) == 1
+        assert text.index(old) > len(text) - len(build._NORM_BODY)
+
+
+def test_replaced_norms_equal_osqps_and_the_maximum(recording):
+    settings, _ = recording
+    lib = ctypes.CDLL(str(NativeFleet(settings).library))
+    fns = {}
+    for name in ("norm_inf", "scaled_norm_inf", "norm_inf_osqp", "scaled_norm_inf_osqp"):
+        f = getattr(lib, f"OSQPVectorf_{name}")
+        f.restype = ctypes.c_double
+        f.argtypes = [ctypes.POINTER(_Vec)] * (2 if name.startswith("scaled") else 1)
+        fns[name] = f
+    rng = np.random.default_rng(3)
+    specials = np.array([np.nan, -0.0, 0.0, np.inf, -np.inf, -1e300, 5e-324])
+    checked = 0
+    for length in range(41):
+        for trial in range(25):
+            v = rng.normal(scale=10.0 ** rng.integers(-3, 4), size=length)
+            if length and trial % 2:
+                pick = rng.random(length) < 0.3
+                v[pick] = rng.choice(specials, pick.sum())
+            if trial == 3:
+                v[:] = -0.0
+            s = np.abs(rng.normal(size=length)) + 0.1
+            a, b = np.ascontiguousarray(v), np.ascontiguousarray(s)
+            # The norm OSQP means: the largest |x_i| that exceeds 0 (NaNs never do), else 0.
+            for name, x in (("norm_inf", np.abs(a)), ("scaled_norm_inf", np.abs(b * a))):
+                x = x[~np.isnan(x)]
+                expected = float(x.max()) if len(x) and x.max() > 0 else 0.0
+                args = ((_vec(b), _vec(a)) if name.startswith("scaled") else (_vec(a),))
+                got, orig = fns[name](*args), fns[f"{name}_osqp"](*args)
+                assert np.float64(got).tobytes() == np.float64(orig).tobytes(), (name, v)
+                assert got == expected, (name, v)
+                checked += 1
+    assert checked == 41 * 25 * 2
