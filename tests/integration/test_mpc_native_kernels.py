@@ -1,7 +1,8 @@
 """The compiled fleet's speed-ups of OSQP's kernels change no bit (issue 13, mixed traffic).
 
-* The straight-line KKT solves (``native/kkt_codegen.py``) against OSQP's own solve, in the
-  same library: a replay of a real 50 % run gives identical commands, statuses and iterations.
+* The straight-line KKT solves (``native/kkt_codegen.py``) and the fused z/y update
+  (``build.py``, ``_FUSE_FILE``) against OSQP's own code, in the same library: a replay of a
+  real 50 % run gives identical commands, statuses and iterations.
 * The replaced infinity norms (``build.py``, ``_NORM_FILE``) against OSQP's originals, kept in
   the library as ``*_osqp``, and against a maximum computed here with numpy, on vectors with
   NaN, -0.0, infinities and every length 0..40 (the AVX loop's tails).
@@ -33,16 +34,16 @@ def recording():
     return settings, fleet.recording
 
 
-def test_straight_line_kkt_solves_are_bit_identical_to_osqps(recording):
+def test_straight_line_kkt_solves_and_fused_update_are_bit_identical_to_osqps(recording):
     settings, rec = recording
     fast = NativeFleet(settings)
     assert fast.fast_kkt_solvers() == 4  # every generated pattern matched the compiled-in one
     try:
         out_fast = replay(fast, rec)
-        assert fast.use_fast_kkt(False) == 0
+        assert fast.use_fast_kernels(False) == 0
         out_osqp = replay(NativeFleet(settings), rec)
     finally:
-        assert fast.use_fast_kkt(True) == 4
+        assert fast.use_fast_kernels(True) == 4
     assert rec.n_vehicle_steps >= 10_000 and out_fast["iterations"].sum() > 100_000
     for key in ("accel_mps2", "status", "mode", "iterations", "slack_active"):
         np.testing.assert_array_equal(out_fast[key], out_osqp[key], err_msg=key)
@@ -98,3 +99,12 @@ def test_replaced_norms_equal_osqps_and_the_maximum(recording):
                 assert got == expected, (name, v)
                 checked += 1
     assert checked == 41 * 25 * 2
+
+
+def test_fused_update_patch_applies_to_the_pinned_osqp():
+    import pipeline.control.mpc.native  # noqa: F401 - the package shadows its build module
+    build = sys.modules["pipeline.control.mpc.native.build"]
+    text = build._osqp_c_sources()[build._FUSE_FILE]
+    solve = text[text.index(b"OSQPInt osqp_solve(OSQPSolver *solver) {"):]
+    assert solve.count(b"pipeline_update_zy(solver);") == 1
+    assert b"update_z(solver)" not in solve and b"update_y(solver)" not in solve

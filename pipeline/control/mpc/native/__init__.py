@@ -57,8 +57,8 @@ def _load(path) -> ctypes.CDLL:
         if hasattr(lib, "mpc_fleet_fast_kkt"):  # absent in libraries built before it (A/B bench)
             lib.mpc_fleet_fast_kkt.restype = ctypes.c_int
             lib.mpc_fleet_fast_kkt.argtypes = []
-            lib.mpc_fleet_use_fast_kkt.restype = ctypes.c_int
-            lib.mpc_fleet_use_fast_kkt.argtypes = [c_int32]
+            lib.mpc_fleet_use_fast_kernels.restype = ctypes.c_int
+            lib.mpc_fleet_use_fast_kernels.argtypes = [c_int32]
         lib.mpc_fleet_step.restype = ctypes.c_int
         lib.mpc_fleet_step.argtypes = [c_void_p, c_double, c_int32] + [c_void_p] * 17
         _LIBS[str(path)] = lib
@@ -126,11 +126,11 @@ class NativeFleet:
         fn = getattr(self._lib, "mpc_fleet_fast_kkt", None)
         return int(fn()) if fn is not None else 0
 
-    def use_fast_kkt(self, on: bool) -> int:
-        """Tests: run the straight-line KKT solves (True, the default) or OSQP's own (False).
-        Process-wide for this library (its solvers are static); returns how many of the four
-        now run the straight-line solve."""
-        return int(self._lib.mpc_fleet_use_fast_kkt(int(on)))
+    def use_fast_kernels(self, on: bool) -> int:
+        """Tests: run the straight-line KKT solves and the fused z/y update (True, the default)
+        or OSQP's own code (False). Process-wide for this library (its solvers are static);
+        returns how many of the four solvers now run the straight-line solve."""
+        return int(self._lib.mpc_fleet_use_fast_kernels(int(on)))
 
     def start(self, slot: int, vehicle_id: str) -> None:
         if self._lib.mpc_fleet_start(self._ptr, int(slot)) != 0:

@@ -204,6 +204,50 @@ OSQPFloat OSQPVectorf_scaled_norm_inf(const OSQPVectorf* S, const OSQPVectorf* v
 """
 
 
+# A third change, bit-identical by construction: the z and y updates of every ADMM iteration
+# (``update_z``, ``update_y`` in auxil.c: six passes over the m-vectors, ew_prod, add_scaled3,
+# ew_bound_vec, add_scaled3, ew_prod, plus) run as one loop that does, per element, the same
+# operations on the same operands in the same order (add_scaled3's "x += b + c" association
+# where OSQP takes that branch). Only with a rho vector (OSQP's default, ``rho_is_vec``); else,
+# or with ``pipeline_fuse_zy = 0`` (the tests' switch, ``mpc_fleet_use_fast_kernels``), OSQP's
+# two functions run.
+_FUSE_FILE = "osqp_api.c"
+_FUSE_SUBST = (
+    (b"    update_z(solver);", b"    pipeline_update_zy(solver);"),
+    (b"    update_y(solver);", b"    /* pipeline: update_y runs inside pipeline_update_zy */"),
+    (b"OSQPInt osqp_solve(OSQPSolver *solver) {", b"""#include "algebra_impl.h"
+int pipeline_fuse_zy = 1; /* pipeline (build.py, _FUSE_FILE): 0 = OSQP's update_z, update_y */
+static void pipeline_update_zy(OSQPSolver* solver) {
+  OSQPSettings*  settings = solver->settings;
+  OSQPWorkspace* work     = solver->work;
+  if (!pipeline_fuse_zy || !settings->rho_is_vec) {
+    update_z(solver);
+    update_y(solver);
+    return;
+  }
+  OSQPInt i, m = work->z->length;
+  OSQPFloat alpha = settings->alpha, oma = (1.0 - settings->alpha);
+  OSQPFloat *restrict z = work->z->values, *restrict y = work->y->values;
+  OSQPFloat *restrict dy = work->delta_y->values;
+  const OSQPFloat *restrict zt = work->ztilde_view->values, *restrict zp = work->z_prev->values;
+  const OSQPFloat *restrict l = work->data->l->values, *restrict u = work->data->u->values;
+  const OSQPFloat *restrict rho = work->rho_vec->values, *restrict rinv = work->rho_inv_vec->values;
+  for (i = 0; i < m; i++) {
+    OSQPFloat zi = rinv[i] * y[i];                          /* ew_prod(z, rho_inv_vec, y) */
+    zi += alpha * zt[i] + oma * zp[i];                      /* add_scaled3, x == a, sca == 1 */
+    zi = c_min(c_max(zi, l[i]), u[i]);                      /* ew_bound_vec */
+    z[i] = zi;
+    OSQPFloat d = alpha * zt[i] + oma * zp[i] + -1.0 * zi;  /* add_scaled3(delta_y, ...) */
+    d *= rho[i];                                            /* ew_prod(delta_y, delta_y, rho) */
+    dy[i] = d;
+    y[i] += d;                                              /* plus(y, y, delta_y) */
+  }
+}
+
+OSQPInt osqp_solve(OSQPSolver *solver) {"""),
+)
+
+
 def _osqp_c_sources() -> dict[str, bytes]:
     """OSQP's embedded C sources (name -> text) as compiled here: patched (see above)."""
     out = {c.name: c.read_bytes() for c in sorted((osqp_sources() / "src").glob("*.c"))}
@@ -214,6 +258,11 @@ def _osqp_c_sources() -> dict[str, bytes]:
         for old, new in _NORM_RENAME:
             text = text.replace(old, new)
         out[_NORM_FILE] = text + _NORM_BODY
+    text = out.get(_FUSE_FILE, b"")
+    if all(text.count(old) == 1 for old, _ in _FUSE_SUBST):
+        for old, new in _FUSE_SUBST:
+            text = text.replace(old, new)
+        out[_FUSE_FILE] = text
     return out
 
 

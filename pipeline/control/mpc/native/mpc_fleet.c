@@ -244,10 +244,15 @@ static int g_initialised = 0;
 /* Tests and benchmarks: how many solvers run the straight-line KKT solve (4 = all). */
 int mpc_fleet_fast_kkt(void) { return g_fast_kkt; }
 
-/* Tests: on = 0 puts OSQP's own solve back in all four solvers (process-wide: the solvers are
- * the library's static workspaces), on = 1 the straight-line ones; returns how many now run the
- * straight-line solve. Only after a fleet was created (the solvers are captured then). */
-int mpc_fleet_use_fast_kkt(int32_t on) {
+/* The fused z/y update patched into OSQP's osqp_solve (build.py, _FUSE_FILE). */
+extern int pipeline_fuse_zy;
+
+/* Tests: on = 0 puts OSQP's own KKT solve back in all four solvers and OSQP's own z/y updates
+ * (process-wide: the solvers are the library's static workspaces), on = 1 the straight-line
+ * solves and the fused update; returns how many solvers now run the straight-line solve. Only
+ * after a fleet was created (the solvers are captured then). */
+int mpc_fleet_use_fast_kernels(int32_t on) {
+  pipeline_fuse_zy = on ? 1 : 0;
   g_fast_kkt = 0;
   for (int k = 0; k < 4 && g_initialised; k++) {
     qdldl_solver *ls = (qdldl_solver *)SOLVERS[k].s->work->linsys_solver;
