@@ -7,8 +7,9 @@ alternately (base, new, base, new, ...), so both see the same machine noise. Pri
 penetration: CPU seconds (process time) each spent in the fleet calls, per CAV vehicle-step and
 per simulated hour, the ratio base/new, the mean OSQP iterations, and whether the two gave
 bit-identical commands, statuses and iterations (they must, for a change sold as a pure
-speed-up). The controller is ~80 % of a mixed MPC run's CPU, the rest (SUMO, the Python loop,
-recording) is untouched by the fleet library.
+speed-up). The controller is most of a mixed MPC run's CPU, the rest (SUMO, the Python loop,
+recording) is untouched by the fleet library: the whole-run line puts the recording run's CPU
+(measured, new build) next to the same run with the base fleet's replay CPU swapped in.
 
 Usage: python benchmarks/bench_mpc_native_ab.py --baseline-lib PATH [--duration 300]
        [--penetrations 0.3,0.5,0.7,0.9] [--flow 2000]
@@ -40,7 +41,9 @@ def main() -> None:
         sc = Scenario(a.flow, pen, 1, "mpc", wf.cav.max_speed_mps)
         settings = mpc_settings(wf).for_scenario(sc.penetration)  # as the traffic stage runs it
         rec_fleet = RecordingFleet(NativeFleet(settings))
+        c0 = time.process_time()
         run = run_scenario(wf, sc, fleet=rec_fleet)
+        run_cpu_s = time.process_time() - c0  # the whole run (SUMO, loop, recording, new fleet)
         fleets = {"base": NativeFleet(settings, library=a.baseline_lib),
                   "new": NativeFleet(settings)}
         cpu = dict.fromkeys(fleets, 0.0)
@@ -70,6 +73,14 @@ def main() -> None:
               f"({1e6 * cpu['new'] / n:.1f} us/step, {cpu['new'] / hours:.1f} s per sim h), "
               f"base/new {cpu['base'] / cpu['new']:.2f}x; outputs bit-identical: {same}; new build "
               f"straight-line KKT solvers: {fleets['new'].fast_kkt_solvers()}/4", flush=True)
+        # Whole run: measured with the new build (its recording overhead included), and the
+        # same run with the base fleet's replay CPU in place of the new one's (an estimate: the
+        # rest of the run does not depend on the fleet library).
+        other = run_cpu_s - cpu["new"]
+        print(f"     whole run CPU per simulated hour: new {run_cpu_s / hours:.1f} s (measured); "
+              f"base {(other + cpu['base']) / hours:.1f} s (estimated: the run minus the new "
+              f"fleet's replay CPU plus the base fleet's); base/new "
+              f"{(other + cpu['base']) / run_cpu_s:.2f}x", flush=True)
 
 
 if __name__ == "__main__":
