@@ -113,7 +113,20 @@ class NativeFleet:
             raise BuildError("mpc_fleet_new failed (horizon too long or library/settings mismatch)")
         self._ptr = ptr
         self._buf = _Buffers()
-        self._u8 = np.zeros(64, np.uint8)
+        self._in_cap = self._out_cap = 0
+        self._grow_inputs(64)
+
+    def _grow_inputs(self, cap: int) -> None:
+        """Input buffers for ``cap`` CAVs and the call's 17 array addresses (inputs, then the
+        output buffers of ``self._buf``, whose arrays start at the views' addresses)."""
+        f64, i64 = (lambda: np.zeros(cap)), (lambda: np.zeros(cap, np.int64))  # noqa: E731
+        self._in = [i64(), f64(), f64(), f64(), f64(), f64(), f64(), i64(), i64(), f64(),
+                    np.zeros(cap, np.uint8)]
+        self._in_cap = cap
+        b = self._buf
+        outs = (b.accel, b.status, b.mode, b.iters, b.slack.view(np.uint8), b.us)
+        self._ptrs = [a.ctypes.data for a in (*self._in, *outs)]
+        self._out_cap = b.cap
 
     def __del__(self) -> None:
         ptr, self._ptr = getattr(self, "_ptr", None), None
@@ -147,17 +160,19 @@ class NativeFleet:
         when a PV appears after a step without one)."""
         m = len(slot)
         out = self._buf.views(m)
-        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-        i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
-        ins = [i64(slot), f64(position_m), f64(speed_mps), f64(accel_mps2), f64(leader_rear_m),
-               f64(leader_speed_mps), f64(leader_accel_mps2), i64(leader_slot),
-               np.zeros(m, np.int64) if leader_key is None else i64(leader_key),
-               f64(desired_speed_mps), np.ascontiguousarray(arrived, dtype=np.uint8)]
-        slack = out.slack_active.view(np.uint8)
-        rc = self._lib.mpc_fleet_step(
-            self._ptr, float(time_s), m, *[a.ctypes.data for a in ins],
-            out.accel_mps2.ctypes.data, out.status.ctypes.data, out.mode.ctypes.data,
-            out.iterations.ctypes.data, slack.ctypes.data, out.solve_us.ctypes.data)
+        if m > self._in_cap or self._out_cap != self._buf.cap:
+            self._grow_inputs(max(m, 2 * self._in_cap))
+        # Copied into persistent buffers whose addresses are taken once: ``a.ctypes.data`` builds
+        # a ctypes helper object per array (17 per step, ~45 us a step in a 70 % run's profile).
+        # Assignment casts like ``np.ascontiguousarray(a, dtype=...)`` did.
+        ins = self._in
+        for buf, a in zip(ins, (slot, position_m, speed_mps, accel_mps2, leader_rear_m,
+                                leader_speed_mps, leader_accel_mps2, leader_slot)):
+            buf[:m] = a
+        ins[8][:m] = 0 if leader_key is None else leader_key
+        ins[9][:m] = desired_speed_mps
+        ins[10][:m] = arrived
+        rc = self._lib.mpc_fleet_step(self._ptr, float(time_s), m, *self._ptrs)
         if rc != 0:
             raise ValueError("mpc_fleet_step: a slot was not started")
         return out
