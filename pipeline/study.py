@@ -12,7 +12,7 @@ above the platoon speed set by the slower humans, and responds like 1 / speed be
 
 * the first trial is at the default speed v0 below ``normalisation.knee_first_penetration``
   (default 50 %) CAVs, where the humans set most platoon speeds and v0 mostly meets the
-  tolerance at once; from it on the first trial is at ``v_k``: at 100 % the fleet *is* the
+  tolerance at once; from that share on it is at ``v_k``: at 100 % the fleet *is* the
   CAVs and ``v_k`` the predicted answer, and measured on the paper's grid (600 s at 500 / 1250
   / 2000 veh/h, MPC / ACC / CACC, seed 1) ``v_k`` met the +-2 % at 51 of the 54 points with
   >= 50 % CAVs (misses: MPC at 2000 veh/h and 50-70 %, +2.9 to +6.9 %);
