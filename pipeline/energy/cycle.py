@@ -317,6 +317,12 @@ def build_cycle(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarra
     defect = validate_trace(t, x, v, rules, a)
     if defect is not None:
         return CycleOutcome(defect)
+    return _sound_trace_cycle(t, x, v, rules)
+
+
+def _sound_trace_cycle(t: np.ndarray, x: np.ndarray, v: np.ndarray,
+                       rules: CycleRules) -> CycleOutcome:
+    """The rest of :func:`build_cycle` for a trace that passed :func:`validate_trace`."""
     if rules.whole_trace:
         return _whole_trace_cycle(t, v, rules)
 

@@ -54,6 +54,8 @@ _CUMULATIVE = {
     "motor_loss_energy_j": "motor_loss_mj",
     "battery_loss_energy_j": "battery_loss_mj",
 }
+_CUMULATIVE_KEYS = tuple(_CUMULATIVE.values())
+_CUMULATIVE_SCALE = tuple(1e-6 if n.endswith("_j") else 1.0 for n in _CUMULATIVE)
 _STATE = ("soc", "max_trace_error_mps")
 _OUTPUTS = tuple(_CUMULATIVE) + _STATE
 _SINKS_MJ = ("aero_mj", "rolling_mj", "kinetic_mj", "brake_friction_mj", "engine_loss_mj",
@@ -109,6 +111,9 @@ class PowertrainFMU:
         self._out_vrs = (c_uint32 * len(_OUTPUTS))(*(self._vr[n] for n in _OUTPUTS))
         self._out_a = np.zeros(len(_OUTPUTS))
         self._out_b = np.zeros(len(_OUTPUTS))
+        # ctypes pointers of the two output buffers, made once (they live as long as self).
+        self._out_ptr = {id(buf): buf.ctypes.data_as(POINTER(c_double))
+                         for buf in (self._out_a, self._out_b)}
         self._vr_len = (c_uint32 * 1)(self._vr["cycle_length"])
         self._vr_params = (c_uint32 * 2)(self._vr["cycle_dt_s"], self._vr["warmup_s"])
         self._vr_cycle = (c_uint32 * 1)(self._vr["cycle_speed_mps"])
@@ -147,11 +152,14 @@ class PowertrainFMU:
             raise FmuRunError(f"{self.name}: {what} failed (status {status}): {msg}")
 
     def _step(self, t: float, h: float) -> None:
-        self._check(self._do_step(self._inst, t, h, True, *self._flag_refs), f"doStep(t={t:g}, h={h:g})")
+        status = self._do_step(self._inst, t, h, True, *self._flag_refs)
+        if status != 0:  # the message is formatted only when needed (a per-vehicle cost)
+            self._check(status, f"doStep(t={t:g}, h={h:g})")
 
     def _read(self, out: np.ndarray) -> None:
-        self._check(self._get_f64(self._inst, self._out_vrs, len(_OUTPUTS),
-                                  out.ctypes.data_as(POINTER(c_double)), len(_OUTPUTS)), "getFloat64")
+        ptr = self._out_ptr.get(id(out)) or out.ctypes.data_as(POINTER(c_double))
+        self._check(self._get_f64(self._inst, self._out_vrs, len(_OUTPUTS), ptr, len(_OUTPUTS)),
+                    "getFloat64")
 
     @staticmethod
     def _validate(speed_mps, dt_s: float, warmup_s: float) -> tuple[np.ndarray, int]:
@@ -160,7 +168,7 @@ class PowertrainFMU:
             raise ValueError(f"speed_mps must be a 1-D array with at least 2 samples, got shape {speed.shape}")
         if speed.size > MAX_SAMPLES:
             raise ValueError(f"speed_mps has {speed.size} samples; the FMUs accept at most {MAX_SAMPLES}")
-        if not np.all(np.isfinite(speed)):
+        if not np.isfinite(speed).all():
             raise ValueError(f"speed_mps contains NaN or inf (first at index {int(np.argmin(np.isfinite(speed)))})")
         if speed.min() < 0.0:
             raise ValueError(f"speed_mps must be >= 0 (min {speed.min():g} at index {int(np.argmin(speed))})")
@@ -180,12 +188,13 @@ class PowertrainFMU:
 
     def _result(self, speed: np.ndarray, dt_s: float, k_warm: int) -> dict[str, float]:
         a, b = self._out_a, self._out_b
-        res: dict[str, float] = {}
-        for i, (fmu_name, key) in enumerate(_CUMULATIVE.items()):
-            d = float(b[i] - a[i])
-            res[key] = d * 1e-6 if fmu_name.endswith("_j") else d
+        # One vector operation instead of a loop: the same float64 difference per output, and
+        # times 1e-6 (J -> MJ) where the loop multiplied, times 1.0 (exact) elsewhere.
+        diff = (b - a).tolist()
+        res: dict[str, float] = {key: d * scale for key, d, scale
+                                 in zip(_CUMULATIVE_KEYS, diff, _CUMULATIVE_SCALE)}
         i_soc = len(_CUMULATIVE)
-        res["soc_delta"] = float(b[i_soc] - a[i_soc])
+        res["soc_delta"] = diff[i_soc]
         res["soc_end"] = float(b[i_soc])
         res["max_trace_error_mps"] = float(b[i_soc + 1])
         res["duration_s"] = (speed.size - 1 - k_warm) * dt_s

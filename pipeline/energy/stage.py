@@ -71,7 +71,8 @@ import pyarrow.parquet as pq
 
 from pipeline import store
 from pipeline.energy import status as st
-from pipeline.energy.cycle import CycleRules, build_cycle
+from pipeline.energy.batch import build_cycles
+from pipeline.energy.cycle import CycleRules
 from pipeline.errors import CorruptPartitionError, FmuCheckError, InputError, StaleError
 from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, file_sha256
 from pipeline.schema import ENERGY
@@ -187,17 +188,12 @@ def _drop_runner(spec, fmu_path: str) -> None:
         del _RUNNERS[key]
 
 
-def _read_chunk(task: ChunkTask) -> pa.Table:
-    path = store.partition_path(Path(task.out_dir), "trajectories", task.scenario_id)
-    filters = [("vehicle_id", "in", list(task.vehicle_ids))]
-    lo_s, hi_s = task.time_window_s
-    if math.isfinite(lo_s):
-        filters.append(("time_s", ">=", lo_s))
-    if math.isfinite(hi_s):
-        filters.append(("time_s", "<=", hi_s))
+def _read_partition(path: Path) -> pa.Table:
+    """The whole trajectory partition (the columns the checks use), rows without a vehicle id
+    dropped (they belong to no vehicle; the driver warns about them)."""
     # Dictionary-decoded strings cost more than the rest of the read together.
     try:
-        table = pq.read_table(path, columns=_columns_to_read(path), filters=filters,
+        table = pq.read_table(path, columns=_columns_to_read(path),
                               read_dictionary=["vehicle_id", "driver"],
                               page_checksum_verification=True)
     except FileNotFoundError:
@@ -208,7 +204,60 @@ def _read_chunk(task: ChunkTask) -> pa.Table:
             raise
         # The driver moves the file aside (the worker's retries must still find it).
         raise CorruptPartitionError(path, reason) from None
-    return table.unify_dictionaries().combine_chunks()
+    table = table.unify_dictionaries().combine_chunks()
+    if table.num_rows and table.column("vehicle_id").null_count:
+        table = table.filter(pc.is_valid(table.column("vehicle_id")))
+    return table
+
+
+@dataclass(frozen=True)
+class _ScenarioRows:
+    """One trajectory partition as numpy columns, with each vehicle's rows in time order."""
+
+    rows: dict[str, np.ndarray]  # vehicle id -> row indices, in time order
+    time_s: np.ndarray
+    position_m: np.ndarray
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray | None  # None: not stored (another tool's trajectories)
+    driver_names: list[str]  # last entry "": a missing driver
+    driver_codes: np.ndarray
+
+
+# Per-process cache of the last partition read: a scenario's chunks run one after the other on
+# each worker (they are submitted in scenario order), and reading and grouping the whole file
+# once costs less than one filtered read per chunk (measured: 0.18 s against 5 x 0.16 s for a
+# 1 h scenario of 2000 vehicles). Keyed by the file's identity (inode, size, mtime), so a
+# partition rewritten by a rerun of the traffic stage is read again.
+_SCENARIO_CACHE: dict[tuple, _ScenarioRows] = {}
+_SCENARIO_LOCK = threading.Lock()
+
+
+def _scenario_rows(task: ChunkTask) -> _ScenarioRows:
+    path = store.partition_path(Path(task.out_dir), "trajectories", task.scenario_id)
+    st_ = os.stat(path)
+    key = (str(path), st_.st_ino, st_.st_size, st_.st_mtime_ns)
+    with _SCENARIO_LOCK:
+        hit = _SCENARIO_CACHE.get(key)
+        if hit is not None:
+            return hit
+        table = _read_partition(path)
+        if table.num_rows:
+            drv = table.column("driver").chunk(0)
+            names = drv.dictionary.to_pylist() + [""]
+            codes = drv.indices.fill_null(len(names) - 1).to_numpy()
+        else:
+            names, codes = [""], np.zeros(0, dtype=np.int32)
+        hit = _ScenarioRows(
+            rows=_group_rows(table),
+            time_s=table.column("time_s").to_numpy(),
+            position_m=table.column("position_m").to_numpy(zero_copy_only=False),
+            speed_mps=table.column("speed_mps").to_numpy(zero_copy_only=False),
+            accel_mps2=(table.column("accel_mps2").to_numpy(zero_copy_only=False)
+                        if "accel_mps2" in table.column_names else None),
+            driver_names=names, driver_codes=codes)
+        _SCENARIO_CACHE.clear()  # one scenario at a time: bounded memory
+        _SCENARIO_CACHE[key] = hit
+        return hit
 
 
 def _vehicle_control_volumes(task: ChunkTask) -> dict[str, CycleRules] | None:
@@ -283,36 +332,62 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             _get_generic(generic[powertrain])
         else:
             _get_runner(task.runner, fmu_path, powertrain, powertrain not in task.declared)
-    table = _read_chunk(task)
-    rows = _group_rows(table)
+    scen = _scenario_rows(task)
+    rows = scen.rows
     own_cv = _vehicle_control_volumes(task)
-    t_all = table.column("time_s").to_numpy()
-    x_all = table.column("position_m").to_numpy()
-    v_all = table.column("speed_mps").to_numpy()
-    a_all = (table.column("accel_mps2").to_numpy(zero_copy_only=False)
-             if "accel_mps2" in table.column_names else None)
-    if table.num_rows:
-        drv = table.column("driver").chunk(0)
-        driver_names = drv.dictionary.to_pylist() + [""]  # last entry: a missing driver
-        driver_codes = drv.indices.fill_null(len(driver_names) - 1).to_numpy()
+    driver_names, driver_codes = scen.driver_names, scen.driver_codes
 
-    cols: dict[str, list] = {name: [] for name in ENERGY.names}
+    # Per vehicle: its driver and either a status (no rows, off route) or its cycle's place
+    # in the batch below. The batch holds the cycled vehicles' rows one after the other (one
+    # gather per column instead of four per vehicle).
+    n_pt = len(task.fmu_paths)
+    drivers: list[str] = []
+    early: list[st.RowStatus | None] = []
+    batch_idx, batch_rules = [], []
     for vid in task.vehicle_ids:
         idx = rows.get(vid)
         if idx is None:
-            outcome, driver = None, ""
-            status = st.Reason.NO_ROWS()
-        else:
-            driver = driver_names[driver_codes[idx[0]]]
-            rules = task.rules if own_cv is None else own_cv.get(vid)
-            if rules is None:
-                outcome, status = None, st.Reason.OFF_ROUTE()
-            else:
-                outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], rules,
-                                      None if a_all is None else a_all[idx])
-                status = outcome.status
-        for powertrain, fmu_path in task.fmu_paths:
-            res, row_status = _empty_result(), status
+            drivers.append("")
+            early.append(st.Reason.NO_ROWS())
+            continue
+        drivers.append(driver_names[driver_codes[idx[0]]])
+        rules = task.rules if own_cv is None else own_cv.get(vid)
+        if rules is None:
+            early.append(st.Reason.OFF_ROUTE())
+            continue
+        early.append(None)
+        batch_idx.append(idx)
+        batch_rules.append(rules)
+    outcomes = iter(())
+    if batch_idx:
+        perm = np.concatenate(batch_idx)
+        stops = np.cumsum([len(i) for i in batch_idx])
+        starts = stops - np.array([len(i) for i in batch_idx])
+
+        a = None if scen.accel_mps2 is None else scen.accel_mps2[perm]
+        outcomes = iter(build_cycles(scen.time_s[perm], scen.position_m[perm],
+                                     scen.speed_mps[perm], a, starts, stops, batch_rules))
+
+    n_out = len(task.vehicle_ids) * n_pt
+    figures = np.full((n_out, len(_RESULT_KEYS)), np.nan)
+    statuses: list[str] = []
+    formatted: dict[st.RowStatus, str] = {}  # most rows share a handful of statuses
+
+    def text(status: st.RowStatus) -> str:
+        try:
+            return formatted[status]
+        except KeyError:
+            return formatted.setdefault(status, status.format())
+        except TypeError:  # unhashable values: format each time
+            return status.format()
+
+    limit = task.rules.max_trace_error_mps
+    for k_v, status in enumerate(early):
+        outcome = next(outcomes) if status is None else None
+        if outcome is not None:
+            status = outcome.status
+        for k_p, (powertrain, fmu_path) in enumerate(task.fmu_paths):
+            row_status = status
             if outcome is not None and outcome.ok:
                 cyc = outcome.cycle
                 gspec = generic.get(powertrain)
@@ -320,8 +395,9 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                     model = _get_generic(gspec) if gspec is not None else _get_runner(
                         task.runner, fmu_path, powertrain, powertrain not in task.declared)
                     out = model.run_cycle(cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
-                    row_status, res = _judge(powertrain, out, task.rules.max_trace_error_mps,
+                    row_status, res = _judge(powertrain, out, limit,
                                              trace_known=gspec is None or bool(gspec.speed_output))
+                    figures[k_v * n_pt + k_p] = [res[k] for k in _RESULT_KEYS]
                 except FmuCheckError:  # the FMU file changed under the run and is broken
                     raise
                 except Exception as exc:  # one vehicle's model failure must not stop the run
@@ -329,18 +405,22 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                         _drop_runner(gspec if gspec is not None else task.runner, fmu_path)
                     row_status = st.Reason.MODEL_ERROR(
                         powertrain=powertrain, error=f"{type(exc).__name__}: {exc}")
-            dist_m = res["distance_m"]
-            per100 = 1e5 / dist_m if dist_m > 0 else math.nan
-            cols["scenario_id"].append(task.scenario_id)
-            cols["vehicle_id"].append(vid)
-            cols["driver"].append(driver)
-            cols["powertrain"].append(powertrain)
-            for k in _RESULT_KEYS:
-                cols[k].append(res[k])
-            cols["fuel_l_per_100km"].append(res["fuel_soc_corrected_l"] * per100)
-            cols["electricity_kwh_per_100km"].append(res["electricity_kwh"] * per100)
-            cols["status"].append(row_status.format())
-    return pa.table(cols, schema=ENERGY)
+                    figures[k_v * n_pt + k_p] = np.nan
+            statuses.append(text(row_status))
+
+    cols: dict[str, Any] = {k: figures[:, j] for j, k in enumerate(_RESULT_KEYS)}
+    dist_m = cols["distance_m"]
+    # Element-wise the same IEEE operations as 1e5 / d (d > 0, else NaN) times the figure.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per100 = np.where(dist_m > 0, 1e5 / dist_m, np.nan)
+    cols["fuel_l_per_100km"] = cols["fuel_soc_corrected_l"] * per100
+    cols["electricity_kwh_per_100km"] = cols["electricity_kwh"] * per100
+    cols["scenario_id"] = [task.scenario_id] * n_out
+    cols["vehicle_id"] = [vid for vid in task.vehicle_ids for _ in range(n_pt)]
+    cols["driver"] = [d for d in drivers for _ in range(n_pt)]
+    cols["powertrain"] = [p for p, _ in task.fmu_paths] * len(task.vehicle_ids)
+    cols["status"] = statuses
+    return pa.table({name: cols[name] for name in ENERGY.names}, schema=ENERGY)
 
 
 # ---- driver side -------------------------------------------------------------------------
