@@ -22,15 +22,29 @@ through the FMI 2.0 builds of CV/EV/HEV (``fmus/fmi2/``, FMUs written in C) with
 and the Python loop, beside the FMI 3 whole-cycle path on the same traces; then the whole
 stage with the three FMI 2.0 builds declared as ``[powertrains.*]`` tables on 1 worker
 (``--generic-only`` skips the FMI 3 stage runs). Target: >= 300 evaluations/s/worker.
+
+Before/after (issue 13): ``--baseline DIR`` names a checkout of another version (e.g.
+``git clone /work/main /tmp/base``, FMUs built there or copied into ``DIR/fmus``); each worker
+count is then measured ``--repeats`` times for both versions, alternately, on the same input,
+each run in its own process (``PYTHONPATH=DIR`` for the baseline), and the ratio is printed.
+Each figure is split into the FMU compute (the whole-cycle ``run_cycle`` calls of the three
+FMUs, measured in this process on a sample of the input's drive cycles) and the rest
+(reading, checks, cycles, rows, dask, writing, fleet table). ``--skip-generic`` leaves out
+the FMI 2.0 measurements.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
+import statistics
+import subprocess
+import sys
 import shutil
 import tempfile
+import math
 import time
 from pathlib import Path
 
@@ -82,7 +96,8 @@ def _synthetic_input(root: Path, n_vehicles: int, per_scenario: int) -> None:
     store.write_table_atomic(pa.Table.from_pylist(rows), root / "scenarios.parquet")
 
 
-def _one_run(src: Path, workdir: Path, n_workers: int, wf) -> tuple[float, int, float]:
+def _one_run(src: Path, workdir: Path, n_workers: int, wf,
+             progress: bool = True) -> tuple[float, int, float]:
     """Wall time, rows written and the summed compute time of the tasks on the workers."""
     from dask.distributed import Client, LocalCluster, get_task_stream
 
@@ -98,7 +113,7 @@ def _one_run(src: Path, workdir: Path, n_workers: int, wf) -> tuple[float, int, 
         client.run(importlib.import_module, "pipeline.energy.stage")
         with get_task_stream(client) as stream:
             t0 = time.perf_counter()
-            run_energy(wf, out, scheduler=cluster.scheduler_address, progress=True)
+            run_energy(wf, out, scheduler=cluster.scheduler_address, progress=progress)
             wall_s = time.perf_counter() - t0
         compute_s = sum(ss["stop"] - ss["start"] for rec in stream.data
                         for ss in rec["startstops"] if ss["action"] == "compute")
@@ -161,6 +176,85 @@ def _generic_workflow(wf):
                                energy=dataclasses.replace(wf.energy, powertrains=list(specs)))
 
 
+def _fmu_compute_ms(src: Path, wf, n_vehicles: int = 300) -> float:
+    """Mean wall time of one ``run_cycle`` call (per vehicle-powertrain evaluation, the
+    workflow's powertrains in turn) on the drive cycles of the first ``n_vehicles`` vehicles
+    of the first scenario that give one: the FMU compute alone, without the stage around it."""
+    from pipeline.energy.cycle import CycleRules, build_cycle
+    from pipeline.energy.fmu_runner import PowertrainFMU
+    from pipeline.energy.stage import _default_fmu_paths
+
+    sid = store.list_partitions(src, "trajectories")[0]
+    traj = store.read_partition(src, "trajectories", sid)
+    rules = CycleRules.from_workflow(wf)  # whole window: every full traverse gives a cycle
+    cycles = []
+    for _, g in traj.groupby("vehicle_id", sort=False):
+        g = g.sort_values("time_s")
+        out = build_cycle(g["time_s"].to_numpy(), g["position_m"].to_numpy(),
+                          g["speed_mps"].to_numpy(), rules)
+        if out.ok:
+            cycles.append(out.cycle)
+        if len(cycles) >= n_vehicles:
+            break
+    paths = _default_fmu_paths(list(wf.energy.powertrains))
+    total_s, n = 0.0, 0
+    for pt, path in paths.items():
+        with PowertrainFMU(path) as fmu:
+            fmu.run_cycle(cycles[0].speed_mps, cycles[0].dt_s, cycles[0].warmup_s)
+            best = math.inf
+            for _ in range(3):  # the least disturbed of three passes (shared machine)
+                t0 = time.perf_counter()
+                for c in cycles:
+                    fmu.run_cycle(c.speed_mps, c.dt_s, warmup_s=c.warmup_s)
+                best = min(best, time.perf_counter() - t0)
+            total_s += best
+            n += len(cycles)
+    return 1e3 * total_s / n
+
+
+def _stage_in_subprocess(src: Path, n_workers: int, workflow: Path,
+                         pythonpath: str | None) -> dict:
+    """One stage run (``--stage-only``) in a fresh process, with ``pythonpath`` first on the
+    path (another checkout's ``pipeline``) or this one's."""
+    env = dict(os.environ)
+    if pythonpath:
+        env["PYTHONPATH"] = pythonpath + os.pathsep + env.get("PYTHONPATH", "")
+    out = subprocess.run([sys.executable, __file__, str(src), "--stage-only", "--workers",
+                          str(n_workers), "--workflow", str(workflow)],
+                         env=env, capture_output=True, text=True, cwd=tempfile.gettempdir())
+    if out.returncode != 0:
+        raise RuntimeError(f"stage run failed ({pythonpath or 'this checkout'}):\n"
+                           f"{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _compare_versions(src: Path, args, wf) -> None:
+    """Baseline and this checkout, alternately, ``args.repeats`` times per worker count."""
+    fmu_ms = _fmu_compute_ms(src, wf)
+    print(f"FMU compute alone (run_cycle, mean of {','.join(wf.energy.powertrains)}): "
+          f"{fmu_ms:.3f} ms per evaluation")
+    for n in [int(w) for w in args.workers.split(",")]:
+        runs: dict[str, list[dict]] = {"baseline": [], "this": []}
+        for r in range(args.repeats):
+            for label, pp in (("baseline", str(args.baseline.resolve())), ("this", None)):
+                res = _stage_in_subprocess(src, n, args.workflow, pp)
+                runs[label].append(res)
+                print(f"  workers={n} run {r + 1} {label:8s} ({res['code']}): "
+                      f"{res['rows']} evaluations in {res['wall_s']:.2f} s -> "
+                      f"{res['rows'] / res['wall_s'] / n:.0f} evaluations/s/worker", flush=True)
+        per_worker = {k: statistics.median(x["rows"] / x["wall_s"] / n for x in v)
+                      for k, v in runs.items()}
+        for k in ("baseline", "this"):
+            ms = 1e3 / per_worker[k]
+            print(f"workers={n} {k:8s}: {per_worker[k]:.0f} evaluations/s/worker, "
+                  f"{ms:.3f} ms per evaluation = FMU compute {fmu_ms:.3f} ms + the rest "
+                  f"{ms - fmu_ms:.3f} ms (median of {args.repeats})")
+        print(f"workers={n}: this checkout is {per_worker['this'] / per_worker['baseline']:.2f}x "
+              f"the baseline's evaluations/s/worker; the rest (all but the FMU compute) "
+              f"{(1e3 / per_worker['baseline'] - fmu_ms) / (1e3 / per_worker['this'] - fmu_ms):.2f}x "
+              f"smaller")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("out", nargs="?", type=Path, help="existing output folder with trajectories/")
@@ -174,8 +268,25 @@ def main() -> None:
                     help="traces for the in-process generic FMI 2.0 measurement")
     ap.add_argument("--generic-only", action="store_true",
                     help="only the generic FMI 2.0 measurements")
+    ap.add_argument("--baseline", type=Path,
+                    help="checkout of another version: measure both, alternately")
+    ap.add_argument("--repeats", type=int, default=2, help="runs per version with --baseline")
+    ap.add_argument("--skip-generic", action="store_true",
+                    help="leave out the FMI 2.0 measurements")
+    ap.add_argument("--stage-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    _bench_generic_in_process(args.generic_traces)
+    if args.stage_only:  # one stage run on an existing input, as a JSON line (--baseline)
+        import pipeline
+
+        wf = load_workflow(args.workflow)
+        with tempfile.TemporaryDirectory(prefix="bench-energy-") as tmp:
+            wall_s, rows, compute_s = _one_run(args.out, Path(tmp), int(args.workers), wf,
+                                               progress=False)
+        print(json.dumps(dict(wall_s=wall_s, rows=rows, compute_s=compute_s,
+                              code=str(Path(pipeline.__file__).parents[1]))))
+        return
+    if not args.skip_generic:
+        _bench_generic_in_process(args.generic_traces)
 
     wf = load_workflow(args.workflow)
     workdir = Path(tempfile.mkdtemp(prefix="bench-energy-"))
@@ -194,12 +305,16 @@ def main() -> None:
 
         print(f"model: FMUs, powertrains: {','.join(wf.energy.powertrains)}, "
               f"vehicles_per_task: {wf.energy.vehicles_per_task}, cores: {os.cpu_count()}")
-        wall_s, rows, compute_s = _one_run(src, workdir, 1, _generic_workflow(wf))
-        print(f"generic FMI 2.0 path, energy stage on 1 worker (cv_fmi2, ev_fmi2, hev_fmi2): "
-              f"{rows} evaluations in {wall_s:.2f} s -> {rows / wall_s:.0f} evaluations/s/worker "
-              f"({'meets' if rows / wall_s >= TARGET_PER_WORKER else 'BELOW'} the "
-              f"{TARGET_PER_WORKER:.0f}/s/worker target); task compute "
-              f"{1e3 * compute_s / rows:.2f} ms per evaluation")
+        if args.baseline is not None:
+            _compare_versions(src.resolve(), args, wf)
+            return
+        if not args.skip_generic:
+            wall_s, rows, compute_s = _one_run(src, workdir, 1, _generic_workflow(wf))
+            print(f"generic FMI 2.0 path, energy stage on 1 worker (cv_fmi2, ev_fmi2, "
+                  f"hev_fmi2): {rows} evaluations in {wall_s:.2f} s -> {rows / wall_s:.0f} "
+                  f"evaluations/s/worker ({'meets' if rows / wall_s >= TARGET_PER_WORKER else 'BELOW'}"
+                  f" the {TARGET_PER_WORKER:.0f}/s/worker target); task compute "
+                  f"{1e3 * compute_s / rows:.2f} ms per evaluation")
         if args.generic_only:
             return
         rates = {}

@@ -7,12 +7,18 @@ per vehicle per powertrain, one partition per scenario) and ``DIR/fleet.parquet`
 How the work is cut and why
 ---------------------------
 * A task is one scenario's chunk of ``energy.vehicles_per_task`` consecutive arrivals. The
-  task gets only the scenario id, the chunk's vehicle ids and their time window, and reads its
-  own rows from the scenario's partition (Parquet filters on ``vehicle_id`` and ``time_s``,
-  the latter skipping row groups), so trajectories never travel through the scheduler and the
-  driver never holds more than the id and time columns of one scenario. Chunks
-  of hundreds of vehicles keep dask's per-task overhead (~1 ms) negligible against the
+  task gets only the scenario id and the chunk's vehicle ids, and reads its rows from the
+  scenario's partition, so trajectories never travel through the scheduler and the driver never
+  holds more than the id and time columns of one scenario. A worker reads the *whole* partition
+  once, groups it by vehicle and keeps it for the scenario's next chunks (``_scenario_rows``,
+  one scenario per process; chunks are submitted in scenario order): trajectory row groups
+  are large, so a filtered read per chunk decoded most of the file every time (measured on a
+  1 h scenario of 2000 vehicles: 0.18 s for the whole file, 5 x 0.16 s filtered). Chunks of
+  hundreds of vehicles keep dask's per-task overhead (~1 ms) negligible against the
   per-vehicle model time.
+* The input checks run over a whole chunk in one numpy pass (:mod:`pipeline.energy.batch`);
+  any vehicle with a flagged sample goes through ``build_cycle`` on its own, so its status is
+  exactly the one that function gives. Rows are built in arrays, one table per chunk.
 * Each worker process loads each FMU once (``_RUNNERS``, a per-process cache keyed by runner,
   FMU path and file mtime) and reuses the instance for every vehicle; the runner resets the
   model between cycles. Instances are never freed: fmpy's ``freeInstance`` unloads the shared
@@ -108,9 +114,8 @@ class ChunkTask:
     rules: CycleRules
     fmu_paths: tuple[tuple[str, str], ...]  # (powertrain, FMU path), in output order
     runner: str = DEFAULT_RUNNER
-    # Every row of these vehicles lies in this time window; a filter on it lets Parquet skip
-    # row groups (trajectories are written in time order), so a task reads about its own
-    # share of the partition rather than all of it.
+    # Every row of these vehicles lies in this time window (informative: a worker reads the
+    # whole partition once for all of the scenario's chunks, see the module docs).
     time_window_s: tuple[float, float] = (-math.inf, math.inf)
     # Powertrains run step by step by pipeline.energy.generic_fmu (name -> PowertrainSpec);
     # the others use ``runner`` (our whole-cycle interface).
@@ -449,12 +454,21 @@ def _plan_chunks(out_dir: Path, scenario_id: str, per_task: int) -> tuple[list[_
     times = t.column("time_s")
     # A NaN time would fall outside any window filter and hide the defect from validation.
     windowed = times.null_count == 0 and not pc.any(pc.is_nan(times)).as_py()
-    frame = pd.DataFrame({"code": vid.indices.fill_null(-1).to_numpy(),
-                          "t": times.to_numpy(zero_copy_only=False)})
-    span = frame[frame["code"] >= 0].groupby("code")["t"].agg(["min", "max"])
+    codes = vid.indices.fill_null(-1).to_numpy()
+    t_all = times.to_numpy(zero_copy_only=False)
+    keep = codes >= 0
+    codes, t_all = codes[keep], t_all[keep]
+    # Each vehicle's first and last time, NaN-skipping like pandas' groupby min/max (fmin/fmax
+    # from NaN: a vehicle whose times are all NaN keeps NaN), in one unbuffered pass each.
+    n_codes = len(vid.dictionary)
+    t_min = np.full(n_codes, np.nan)
+    t_max = np.full(n_codes, np.nan)
+    np.fmin.at(t_min, codes, t_all)
+    np.fmax.at(t_max, codes, t_all)
+    present = np.flatnonzero(np.bincount(codes, minlength=n_codes) > 0)
     names = vid.dictionary.to_pylist()
-    ids = [names[c] for c in span.index]
-    t_min, t_max = span["min"].to_numpy(), span["max"].to_numpy()
+    ids = [names[c] for c in present]
+    t_min, t_max = t_min[present], t_max[present]
     order = sorted(range(len(ids)), key=lambda i: (t_min[i], ids[i]))
     chunks = []
     for k in range(0, len(order), per_task):
