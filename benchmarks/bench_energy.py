@@ -97,8 +97,11 @@ def _synthetic_input(root: Path, n_vehicles: int, per_scenario: int) -> None:
 
 
 def _one_run(src: Path, workdir: Path, n_workers: int, wf,
-             progress: bool = True) -> tuple[float, int, float]:
-    """Wall time, rows written and the summed compute time of the tasks on the workers."""
+             progress: bool = True, cpu: dict | None = None) -> tuple[float, int, float]:
+    """Wall time, rows written and the summed compute time of the tasks on the workers.
+
+    ``cpu``, when given, receives the CPU seconds the run cost the workers (summed) and the
+    driver process: on a shared machine these are steadier than wall times."""
     from dask.distributed import Client, LocalCluster, get_task_stream
 
     out = workdir / f"w{n_workers}"
@@ -112,11 +115,18 @@ def _one_run(src: Path, workdir: Path, n_workers: int, wf,
         # Imports are a once-per-worker cost, not throughput: pay them before the clock.
         client.run(importlib.import_module, "pipeline.energy.stage")
         with get_task_stream(client) as stream:
+            w0 = client.run(time.process_time)
+            d0 = time.process_time()
             t0 = time.perf_counter()
             run_energy(wf, out, scheduler=cluster.scheduler_address, progress=progress)
             wall_s = time.perf_counter() - t0
+            d1 = time.process_time()
+            w1 = client.run(time.process_time)
         compute_s = sum(ss["stop"] - ss["start"] for rec in stream.data
                         for ss in rec["startstops"] if ss["action"] == "compute")
+    if cpu is not None:
+        cpu["workers_s"] = sum(w1[w] - w0[w] for w in w1)
+        cpu["driver_s"] = d1 - d0
     rows = len(store.read_dataset(out, "energy", columns=["status"]))
     return wall_s, rows, compute_s
 
@@ -241,14 +251,24 @@ def _compare_versions(src: Path, args, wf) -> None:
                 runs[label].append(res)
                 print(f"  workers={n} run {r + 1} {label:8s} ({res['code']}): "
                       f"{res['rows']} evaluations in {res['wall_s']:.2f} s -> "
-                      f"{res['rows'] / res['wall_s'] / n:.0f} evaluations/s/worker", flush=True)
+                      f"{res['rows'] / res['wall_s'] / n:.0f} evaluations/s/worker; CPU per "
+                      f"evaluation: workers {1e3 * res['workers_s'] / res['rows']:.3f} ms, "
+                      f"driver {1e3 * res['driver_s'] / res['rows']:.3f} ms", flush=True)
         per_worker = {k: statistics.median(x["rows"] / x["wall_s"] / n for x in v)
                       for k, v in runs.items()}
+        cpu_ms = {k: statistics.median(1e3 * x["workers_s"] / x["rows"] for x in v)
+                  for k, v in runs.items()}
+        drv_ms = {k: statistics.median(1e3 * x["driver_s"] / x["rows"] for x in v)
+                  for k, v in runs.items()}
         for k in ("baseline", "this"):
             ms = 1e3 / per_worker[k]
             print(f"workers={n} {k:8s}: {per_worker[k]:.0f} evaluations/s/worker, "
                   f"{ms:.3f} ms per evaluation = FMU compute {fmu_ms:.3f} ms + the rest "
-                  f"{ms - fmu_ms:.3f} ms (median of {args.repeats})")
+                  f"{ms - fmu_ms:.3f} ms; CPU per evaluation: workers {cpu_ms[k]:.3f} ms "
+                  f"(the rest {cpu_ms[k] - fmu_ms:.3f} ms), driver {drv_ms[k]:.3f} ms "
+                  f"(medians of {args.repeats})")
+        print(f"workers={n}: worker CPU per evaluation {cpu_ms['baseline'] / cpu_ms['this']:.2f}x "
+              f"smaller than the baseline's, driver CPU {drv_ms['baseline'] / drv_ms['this']:.2f}x")
         print(f"workers={n}: this checkout is {per_worker['this'] / per_worker['baseline']:.2f}x "
               f"the baseline's evaluations/s/worker; the rest (all but the FMU compute) "
               f"{(1e3 / per_worker['baseline'] - fmu_ms) / (1e3 / per_worker['this'] - fmu_ms):.2f}x "
@@ -280,9 +300,10 @@ def main() -> None:
 
         wf = load_workflow(args.workflow)
         with tempfile.TemporaryDirectory(prefix="bench-energy-") as tmp:
+            cpu: dict = {}
             wall_s, rows, compute_s = _one_run(args.out, Path(tmp), int(args.workers), wf,
-                                               progress=False)
-        print(json.dumps(dict(wall_s=wall_s, rows=rows, compute_s=compute_s,
+                                               progress=False, cpu=cpu)
+        print(json.dumps(dict(wall_s=wall_s, rows=rows, compute_s=compute_s, **cpu,
                               code=str(Path(pipeline.__file__).parents[1]))))
         return
     if not args.skip_generic:

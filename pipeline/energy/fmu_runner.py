@@ -118,6 +118,8 @@ class PowertrainFMU:
         self._vr_params = (c_uint32 * 2)(self._vr["cycle_dt_s"], self._vr["warmup_s"])
         self._vr_cycle = (c_uint32 * 1)(self._vr["cycle_speed_mps"])
         self._vr_input = (c_uint32 * 1)(self._vr[_VR_SPEED_DEMAND])
+        self._n_buf = (c_uint64 * 1)()  # argument buffers of run_cycle, reused per call
+        self._params_buf = (c_double * 2)()
         self._closed = False
 
     # -- plumbing -----------------------------------------------------------------------------
@@ -138,6 +140,9 @@ class PowertrainFMU:
         self._exit_cfg = fn("fmi3ExitConfigurationMode", c_void_p)
         self._set_u64 = fn("fmi3SetUInt64", c_void_p, vrp, c_size_t, POINTER(c_uint64), c_size_t)
         self._set_f64 = fn("fmi3SetFloat64", c_void_p, vrp, c_size_t, dp, c_size_t)
+        # The same function taking the array as an address: a numpy buffer's ``.ctypes.data``
+        # costs a fraction of ``data_as(POINTER(c_double))`` per call.
+        self._set_f64_addr = fn("fmi3SetFloat64", c_void_p, vrp, c_size_t, c_void_p, c_size_t)
         self._get_f64 = fn("fmi3GetFloat64", c_void_p, vrp, c_size_t, dp, c_size_t)
         self._enter_init = fn("fmi3EnterInitializationMode", c_void_p, c_bool, c_double, c_double, c_bool, c_double)
         self._exit_init = fn("fmi3ExitInitializationMode", c_void_p)
@@ -219,11 +224,13 @@ class PowertrainFMU:
         self._start(dt_s, warmup_s)
         n = speed.size
         self._check(self._enter_cfg(self._inst), "enterConfigurationMode")
-        self._check(self._set_u64(self._inst, self._vr_len, 1, (c_uint64 * 1)(n), 1), "set cycle_length")
+        self._n_buf[0] = n
+        self._check(self._set_u64(self._inst, self._vr_len, 1, self._n_buf, 1), "set cycle_length")
         self._check(self._exit_cfg(self._inst), "exitConfigurationMode")
-        params = (c_double * 2)(dt_s, k_warm * dt_s)
+        params = self._params_buf
+        params[0], params[1] = dt_s, k_warm * dt_s
         self._check(self._set_f64(self._inst, self._vr_params, 2, params, 2), "set cycle_dt_s, warmup_s")
-        self._check(self._set_f64(self._inst, self._vr_cycle, 1, speed.ctypes.data_as(POINTER(c_double)), n),
+        self._check(self._set_f64_addr(self._inst, self._vr_cycle, 1, speed.ctypes.data, n),
                     "set cycle_speed_mps")
         self._check(self._enter_init(self._inst, False, 0.0, 0.0, True, (n - 1) * dt_s), "enterInitializationMode")
         self._check(self._exit_init(self._inst), "exitInitializationMode")

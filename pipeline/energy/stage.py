@@ -292,10 +292,15 @@ def _group_rows(table: pa.Table) -> dict[str, np.ndarray]:
     stops = np.r_[starts[1:], len(order)]
     names = col.dictionary.to_pylist()
     t = table.column("time_s").to_numpy()
+    # Which vehicles' rows are out of time order, for all vehicles in one pass (a decrease
+    # between two consecutive rows of one vehicle; the step into the next vehicle is ignored).
+    cum = np.concatenate([[0], np.cumsum(np.diff(t[order]) < 0)])
+    # Vehicle k's own differences are those of positions starts[k] .. stops[k] - 2.
+    unsorted = (cum[stops - 1] - cum[starts]) > 0
     rows = {}
-    for s, e in zip(starts, stops):
+    for k, (s, e) in enumerate(zip(starts.tolist(), stops.tolist())):
         idx = order[s:e]
-        if np.any(np.diff(t[idx]) < 0):
+        if unsorted[k]:
             idx = idx[np.argsort(t[idx], kind="stable")]
         rows[names[sorted_codes[s]]] = idx
     return rows
