@@ -9,9 +9,10 @@ The result is the same as calling :func:`pipeline.energy.cycle.build_cycle` on e
   exactly the float64 operations ``validate_trace`` applies to one vehicle's slice, so each
   element has the same value; differences that straddle two vehicles are ignored;
 * a vehicle with no flagged element passes every check, so ``validate_trace`` would return
-  ``None`` for it: it goes straight to the control-volume clipping;
-* a vehicle with a flagged element, or fewer than two samples, is handed whole to
-  ``build_cycle``, which names its first defect exactly as before. The fast path is thus only
+  ``None`` for it: ``build_cycle(..., checked=True)`` goes straight to the control-volume
+  clipping;
+* a vehicle with a flagged element, or fewer than two samples, is handed to ``build_cycle``
+  with every check on, which names its first defect exactly as before. The fast path is thus only
   ever used to *skip* work whose outcome is known, never to decide a status on its own.
 """
 
@@ -20,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.energy.cycle import (ACCEL_TOL_MPS2, POSITION_TOL_M, _DT_REL_TOL, CycleOutcome,
-                                   CycleRules, _sound_trace_cycle, build_cycle)
+                                   CycleRules, build_cycle)
 
 # The fields the checks read; per-vehicle rules (own control volumes) may differ only in others.
 _CHECK_FIELDS = ("dt_s", "speed_max_mps", "accel_min_mps2", "accel_max_mps2")
@@ -62,11 +63,13 @@ def _flagged(t, x, v, a, starts: np.ndarray, stops: np.ndarray,
 
 def build_cycles(t: np.ndarray, x: np.ndarray, v: np.ndarray, a: np.ndarray | None,
                  starts: np.ndarray, stops: np.ndarray,
-                 rules: list[CycleRules]) -> list[CycleOutcome]:
+                 rules: list[CycleRules], build_one=build_cycle) -> list[CycleOutcome]:
     """``build_cycle(t[s:e], x[s:e], v[s:e], rules[i], a[s:e])`` for every vehicle ``i``.
 
     ``t, x, v, a`` hold the vehicles one after the other, each in time order; vehicle ``i``
-    occupies ``[starts[i], stops[i])``. Never raises on bad data.
+    occupies ``[starts[i], stops[i])``. Every vehicle goes through ``build_one`` (the energy
+    stage passes its own reference to ``build_cycle``), with ``checked=True`` when the chunk
+    pass found nothing to flag in its trace. Never raises on bad data.
     """
     t = np.asarray(t, dtype=np.float64)
     x = np.asarray(x, dtype=np.float64)
@@ -83,9 +86,6 @@ def build_cycles(t: np.ndarray, x: np.ndarray, v: np.ndarray, a: np.ndarray | No
                else np.ones(len(rules), dtype=bool))
     out = []
     for i, (s, e) in enumerate(zip(starts.tolist(), stops.tolist())):
-        if flagged[i]:
-            out.append(build_cycle(t[s:e], x[s:e], v[s:e], rules[i],
-                                   None if a is None else a[s:e]))
-        else:
-            out.append(_sound_trace_cycle(t[s:e], x[s:e], v[s:e], rules[i]))
+        out.append(build_one(t[s:e], x[s:e], v[s:e], rules[i], None if a is None else a[s:e],
+                             checked=not flagged[i]))
     return out

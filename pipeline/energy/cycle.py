@@ -302,11 +302,14 @@ def warmup_ramp(first_speed_mps: float, accel_mps2: float, dt_s: float) -> np.nd
 
 
 def build_cycle(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarray,
-                rules: CycleRules, accel_mps2: np.ndarray | None = None) -> CycleOutcome:
+                rules: CycleRules, accel_mps2: np.ndarray | None = None, *,
+                checked: bool = False) -> CycleOutcome:
     """Turn one vehicle's trace (time-ordered) into a :class:`DriveCycle`, or say why not.
 
     Applies the input checks and the partial-vehicle rule of this module's docstring. Never
-    raises on bad data: every problem becomes the outcome's status.
+    raises on bad data: every problem becomes the outcome's status. ``checked=True`` skips
+    :func:`validate_trace`; only :func:`pipeline.energy.batch.build_cycles` passes it, for a
+    trace it has just found free of every defect those checks look for.
     """
     t = np.asarray(time_s, dtype=np.float64)
     x = np.asarray(position_m, dtype=np.float64)
@@ -314,7 +317,7 @@ def build_cycle(time_s: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarra
     a = None if accel_mps2 is None else np.asarray(accel_mps2, dtype=np.float64)
     if not (len(t) == len(x) == len(v)) or (a is not None and len(a) != len(t)):
         return CycleOutcome(Reason.RAGGED())
-    defect = validate_trace(t, x, v, rules, a)
+    defect = None if checked else validate_trace(t, x, v, rules, a)
     if defect is not None:
         return CycleOutcome(defect)
     return _sound_trace_cycle(t, x, v, rules)
