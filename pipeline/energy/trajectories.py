@@ -78,6 +78,8 @@ class ScenarioRows:
 # partition rewritten by a rerun of the traffic stage is read again.
 _SCENARIO_CACHE: dict[tuple, ScenarioRows] = {}
 _SCENARIO_LOCK = threading.Lock()
+#: Partition reads of this process (a worker's cache misses; benchmarks print it).
+READS = [0]
 
 
 def scenario_rows(out_dir: Path, scenario_id: str) -> ScenarioRows:
@@ -90,6 +92,7 @@ def scenario_rows(out_dir: Path, scenario_id: str) -> ScenarioRows:
         hit = _SCENARIO_CACHE.get(key)
         if hit is not None:
             return hit
+        READS[0] += 1
         table = _read_partition(path)
         if table.num_rows:
             drv = table.column("driver").chunk(0)
