@@ -187,7 +187,7 @@ def _generic_workflow(wf):
 
 
 def _fmu_compute_ms(src: Path, wf, n_vehicles: int = 300) -> float:
-    """Mean wall time of one ``run_cycle`` call (per vehicle-powertrain evaluation, the
+    """Mean CPU time of one ``run_cycle`` call (per vehicle-powertrain evaluation, the
     workflow's powertrains in turn) on the drive cycles of the first ``n_vehicles`` vehicles
     of the first scenario that give one: the FMU compute alone, without the stage around it."""
     from pipeline.energy.cycle import CycleRules, build_cycle
@@ -213,10 +213,11 @@ def _fmu_compute_ms(src: Path, wf, n_vehicles: int = 300) -> float:
             fmu.run_cycle(cycles[0].speed_mps, cycles[0].dt_s, cycles[0].warmup_s)
             best = math.inf
             for _ in range(3):  # the least disturbed of three passes (shared machine)
-                t0 = time.perf_counter()
+                # CPU time of this (single-threaded) process, like the workers' CPU figures
+                t0 = time.process_time()
                 for c in cycles:
                     fmu.run_cycle(c.speed_mps, c.dt_s, warmup_s=c.warmup_s)
-                best = min(best, time.perf_counter() - t0)
+                best = min(best, time.process_time() - t0)
             total_s += best
             n += len(cycles)
     return 1e3 * total_s / n
@@ -241,7 +242,7 @@ def _stage_in_subprocess(src: Path, n_workers: int, workflow: Path,
 def _compare_versions(src: Path, args, wf) -> None:
     """Baseline and this checkout, alternately, ``args.repeats`` times per worker count."""
     fmu_ms = _fmu_compute_ms(src, wf)
-    print(f"FMU compute alone (run_cycle, mean of {','.join(wf.energy.powertrains)}): "
+    print(f"FMU compute alone (run_cycle CPU time, mean of {','.join(wf.energy.powertrains)}): "
           f"{fmu_ms:.3f} ms per evaluation")
     for n in [int(w) for w in args.workers.split(",")]:
         runs: dict[str, list[dict]] = {"baseline": [], "this": []}
