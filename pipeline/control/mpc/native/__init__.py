@@ -54,6 +54,11 @@ def _load(path) -> ctypes.CDLL:
         lib.mpc_fleet_stop.argtypes = [c_void_p, c_int32]
         lib.mpc_fleet_free.restype = None
         lib.mpc_fleet_free.argtypes = [c_void_p]
+        if hasattr(lib, "mpc_fleet_fast_kkt"):  # absent in libraries built before it (A/B bench)
+            lib.mpc_fleet_fast_kkt.restype = ctypes.c_int
+            lib.mpc_fleet_fast_kkt.argtypes = []
+            lib.mpc_fleet_use_fast_kernels.restype = ctypes.c_int
+            lib.mpc_fleet_use_fast_kernels.argtypes = [c_int32]
         lib.mpc_fleet_step.restype = ctypes.c_int
         lib.mpc_fleet_step.argtypes = [c_void_p, c_double, c_int32] + [c_void_p] * 17
         _LIBS[str(path)] = lib
@@ -65,13 +70,16 @@ class NativeFleet:
 
     backend = "native"
 
-    def __init__(self, settings: MPCSettings, force_fail_every: int = 0) -> None:
+    def __init__(self, settings: MPCSettings, force_fail_every: int = 0,
+                 library: str | None = None) -> None:
+        """``library``: a prebuilt fleet library to load instead of building one for
+        ``settings`` (benchmarks: an older build for an A/B in one process)."""
         o = settings.osqp
         if o.warm_start != "previous" or settings.naive_rebuild or not o.adaptive_rho_interval:
             raise BuildError("the compiled backend supports OSQP warm_start='previous' with a "
                              "fixed adaptive_rho_interval and no naive rebuild only")
         self.settings = settings
-        self.library = build(settings)
+        self.library = build(settings) if library is None else library
         try:
             self._lib = _load(self.library)
         except OSError as exc:
@@ -105,12 +113,37 @@ class NativeFleet:
             raise BuildError("mpc_fleet_new failed (horizon too long or library/settings mismatch)")
         self._ptr = ptr
         self._buf = _Buffers()
-        self._u8 = np.zeros(64, np.uint8)
+        self._in_cap = self._out_cap = 0
+        self._grow_inputs(64)
+
+    def _grow_inputs(self, cap: int) -> None:
+        """Input buffers for ``cap`` CAVs and the call's 17 array addresses (inputs, then the
+        output buffers of ``self._buf``, whose arrays start at the views' addresses)."""
+        f64, i64 = (lambda: np.zeros(cap)), (lambda: np.zeros(cap, np.int64))  # noqa: E731
+        self._in = [i64(), f64(), f64(), f64(), f64(), f64(), f64(), i64(), i64(), f64(),
+                    np.zeros(cap, np.uint8)]
+        self._in_cap = cap
+        b = self._buf
+        outs = (b.accel, b.status, b.mode, b.iters, b.slack.view(np.uint8), b.us)
+        self._ptrs = [a.ctypes.data for a in (*self._in, *outs)]
+        self._out_cap = b.cap
 
     def __del__(self) -> None:
         ptr, self._ptr = getattr(self, "_ptr", None), None
         if ptr:
             self._lib.mpc_fleet_free(ptr)
+
+    def fast_kkt_solvers(self) -> int:
+        """How many of the four OSQP solvers run the straight-line KKT solve (kkt_codegen.py;
+        4 expected: fewer means a factor pattern differed and the generic solve is used)."""
+        fn = getattr(self._lib, "mpc_fleet_fast_kkt", None)
+        return int(fn()) if fn is not None else 0
+
+    def use_fast_kernels(self, on: bool) -> int:
+        """Tests: run the straight-line KKT solves and the fused z/y update (True, the default)
+        or OSQP's own code (False). Process-wide for this library (its solvers are static);
+        returns how many of the four solvers now run the straight-line solve."""
+        return int(self._lib.mpc_fleet_use_fast_kernels(int(on)))
 
     def start(self, slot: int, vehicle_id: str) -> None:
         if self._lib.mpc_fleet_start(self._ptr, int(slot)) != 0:
@@ -127,17 +160,19 @@ class NativeFleet:
         when a PV appears after a step without one)."""
         m = len(slot)
         out = self._buf.views(m)
-        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-        i64 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
-        ins = [i64(slot), f64(position_m), f64(speed_mps), f64(accel_mps2), f64(leader_rear_m),
-               f64(leader_speed_mps), f64(leader_accel_mps2), i64(leader_slot),
-               np.zeros(m, np.int64) if leader_key is None else i64(leader_key),
-               f64(desired_speed_mps), np.ascontiguousarray(arrived, dtype=np.uint8)]
-        slack = out.slack_active.view(np.uint8)
-        rc = self._lib.mpc_fleet_step(
-            self._ptr, float(time_s), m, *[a.ctypes.data for a in ins],
-            out.accel_mps2.ctypes.data, out.status.ctypes.data, out.mode.ctypes.data,
-            out.iterations.ctypes.data, slack.ctypes.data, out.solve_us.ctypes.data)
+        if m > self._in_cap or self._out_cap != self._buf.cap:
+            self._grow_inputs(max(m, 2 * self._in_cap))
+        # Copied into persistent buffers whose addresses are taken once: ``a.ctypes.data`` builds
+        # a ctypes helper object per array (17 per step, ~45 us a step in a 70 % run's profile).
+        # Assignment casts like ``np.ascontiguousarray(a, dtype=...)`` did.
+        ins = self._in
+        for buf, a in zip(ins, (slot, position_m, speed_mps, accel_mps2, leader_rear_m,
+                                leader_speed_mps, leader_accel_mps2, leader_slot)):
+            buf[:m] = a
+        ins[8][:m] = 0 if leader_key is None else leader_key
+        ins[9][:m] = desired_speed_mps
+        ins[10][:m] = arrived
+        rc = self._lib.mpc_fleet_step(self._ptr, float(time_s), m, *self._ptrs)
         if rc != 0:
             raise ValueError("mpc_fleet_step: a slot was not started")
         return out

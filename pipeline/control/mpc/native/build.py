@@ -32,6 +32,8 @@ import tempfile
 import uuid
 from pathlib import Path
 
+from pipeline.control.mpc.native import kkt_codegen
+
 HERE = Path(__file__).resolve().parent
 # Outside the package on purpose: pipeline/control is hashed into the traffic stage's code
 # fingerprint (pipeline/provenance.py), and build products there would change it.
@@ -135,11 +137,132 @@ _PATCH_NEW = (b"if(can_check_termination || can_print || can_adapt_rho) "
               b"{ /* pipeline: no residuals at iteration 1 (direct solver) */")
 
 
+# A second change, bit-identical by construction: the infinity norms of the termination checks
+# (``OSQPVectorf_norm_inf``, ``OSQPVectorf_scaled_norm_inf``: about 15 % of the fleet's time in a 50 %
+# run after the KKT solves were compiled in) run one compare-and-select chain that the compiler
+# cannot vectorise (NaN semantics). The replacements keep independent running maxima (AVX lanes
+# where the target has AVX, else four scalar chains). The result is the
+# largest |v_i| (or |S_i v_i|) that compares greater than 0, NaNs ignored as OSQP's ``>`` ignores
+# them; a maximum is exact and independent of the order it is taken in, so the value is the same
+# bit for bit. The originals are renamed (``*_osqp``) and the replacements appended.
+_NORM_FILE = "vector.c"
+_NORM_RENAME = (
+    (b"OSQPFloat OSQPVectorf_norm_inf(const OSQPVectorf* v) {",
+     b"OSQPFloat OSQPVectorf_norm_inf_osqp(const OSQPVectorf* v) {"),
+    (b"OSQPFloat OSQPVectorf_scaled_norm_inf(const OSQPVectorf* S,",
+     b"OSQPFloat OSQPVectorf_scaled_norm_inf_osqp(const OSQPVectorf* S,"),
+)
+_NORM_BODY = b"""
+/* pipeline: running maxima, AVX where the compiler targets it (build.py, _NORM_FILE). With
+ * a >= 0 or NaN, c_absval's ternary and fabs give the same maximum (-0.0 and +0.0 both fail
+ * "> m" for m >= 0), and _mm256_max_pd(a, m) is "a > m ? a : m" lane by lane (m when a is NaN). */
+#ifdef __AVX__
+#include <immintrin.h>
+#define PIPE_NORM_BODY(ELEM, VEC)                                                              \\
+  OSQPInt i = 0, len = v->length;                                                            \\
+  const OSQPFloat *vv = v->values;                                                           \\
+  const __m256d sign = _mm256_set1_pd(-0.0);                                                 \\
+  __m256d m0 = _mm256_setzero_pd(), m1 = _mm256_setzero_pd();                                \\
+  for (; i + 8 <= len; i += 8) {                                                             \\
+    m0 = _mm256_max_pd(_mm256_andnot_pd(sign, VEC(i)), m0);                                  \\
+    m1 = _mm256_max_pd(_mm256_andnot_pd(sign, VEC(i + 4)), m1);                              \\
+  }                                                                                          \\
+  m0 = _mm256_max_pd(m1, m0);                                                                \\
+  double lanes[4], mx = 0.0, a;                                                              \\
+  _mm256_storeu_pd(lanes, m0);                                                               \\
+  for (int k = 0; k < 4; k++) if (lanes[k] > mx) mx = lanes[k];                              \\
+  for (; i < len; i++) { a = c_absval(ELEM(i)); if (a > mx) mx = a; }                        \\
+  return mx;
+#else
+#define PIPE_NORM_BODY(ELEM, VEC)                                                              \\
+  OSQPInt i = 0, len = v->length;                                                            \\
+  const OSQPFloat *vv = v->values;                                                           \\
+  OSQPFloat m0 = 0.0, m1 = 0.0, m2 = 0.0, m3 = 0.0, a0, a1, a2, a3;                          \\
+  for (; i + 4 <= len; i += 4) {                                                             \\
+    a0 = c_absval(ELEM(i)); a1 = c_absval(ELEM(i + 1));                                      \\
+    a2 = c_absval(ELEM(i + 2)); a3 = c_absval(ELEM(i + 3));                                  \\
+    if (a0 > m0) m0 = a0;                                                                    \\
+    if (a1 > m1) m1 = a1;                                                                    \\
+    if (a2 > m2) m2 = a2;                                                                    \\
+    if (a3 > m3) m3 = a3;                                                                    \\
+  }                                                                                          \\
+  for (; i < len; i++) { a0 = c_absval(ELEM(i)); if (a0 > m0) m0 = a0; }                     \\
+  if (m1 > m0) m0 = m1;                                                                      \\
+  if (m2 > m0) m0 = m2;                                                                      \\
+  if (m3 > m0) m0 = m3;                                                                      \\
+  return m0;
+#endif
+#define PIPE_E1(k) (vv[k])
+#define PIPE_V1(k) _mm256_loadu_pd(vv + (k))
+#define PIPE_E2(k) (Sv[k] * vv[k])
+#define PIPE_V2(k) _mm256_mul_pd(_mm256_loadu_pd(Sv + (k)), _mm256_loadu_pd(vv + (k)))
+OSQPFloat OSQPVectorf_norm_inf(const OSQPVectorf* v) { PIPE_NORM_BODY(PIPE_E1, PIPE_V1) }
+OSQPFloat OSQPVectorf_scaled_norm_inf(const OSQPVectorf* S, const OSQPVectorf* v) {
+  const OSQPFloat *Sv = S->values;
+  PIPE_NORM_BODY(PIPE_E2, PIPE_V2)
+}
+"""
+
+
+# A third change, bit-identical by construction: the z and y updates of every ADMM iteration
+# (``update_z``, ``update_y`` in auxil.c: six passes over the m-vectors, ew_prod, add_scaled3,
+# ew_bound_vec, add_scaled3, ew_prod, plus) run as one loop that does, per element, the same
+# operations on the same operands in the same order (add_scaled3's "x += b + c" association
+# where OSQP takes that branch). Only with a rho vector (OSQP's default, ``rho_is_vec``); else,
+# or with ``pipeline_fuse_zy = 0`` (the tests' switch, ``mpc_fleet_use_fast_kernels``), OSQP's
+# two functions run.
+_FUSE_FILE = "osqp_api.c"
+_FUSE_SUBST = (
+    (b"    update_z(solver);", b"    pipeline_update_zy(solver);"),
+    (b"    update_y(solver);", b"    /* pipeline: update_y runs inside pipeline_update_zy */"),
+    (b"OSQPInt osqp_solve(OSQPSolver *solver) {", b"""#include "algebra_impl.h"
+int pipeline_fuse_zy = 1; /* pipeline (build.py, _FUSE_FILE): 0 = OSQP's update_z, update_y */
+static void pipeline_update_zy(OSQPSolver* solver) {
+  OSQPSettings*  settings = solver->settings;
+  OSQPWorkspace* work     = solver->work;
+  if (!pipeline_fuse_zy || !settings->rho_is_vec) {
+    update_z(solver);
+    update_y(solver);
+    return;
+  }
+  OSQPInt i, m = work->z->length;
+  OSQPFloat alpha = settings->alpha, oma = (1.0 - settings->alpha);
+  OSQPFloat *restrict z = work->z->values, *restrict y = work->y->values;
+  OSQPFloat *restrict dy = work->delta_y->values;
+  const OSQPFloat *restrict zt = work->ztilde_view->values, *restrict zp = work->z_prev->values;
+  const OSQPFloat *restrict l = work->data->l->values, *restrict u = work->data->u->values;
+  const OSQPFloat *restrict rho = work->rho_vec->values, *restrict rinv = work->rho_inv_vec->values;
+  for (i = 0; i < m; i++) {
+    OSQPFloat zi = rinv[i] * y[i];                          /* ew_prod(z, rho_inv_vec, y) */
+    zi += alpha * zt[i] + oma * zp[i];                      /* add_scaled3, x == a, sca == 1 */
+    zi = c_min(c_max(zi, l[i]), u[i]);                      /* ew_bound_vec */
+    z[i] = zi;
+    OSQPFloat d = alpha * zt[i] + oma * zp[i] + -1.0 * zi;  /* add_scaled3(delta_y, ...) */
+    d *= rho[i];                                            /* ew_prod(delta_y, delta_y, rho) */
+    dy[i] = d;
+    y[i] += d;                                              /* plus(y, y, delta_y) */
+  }
+}
+
+OSQPInt osqp_solve(OSQPSolver *solver) {"""),
+)
+
+
 def _osqp_c_sources() -> dict[str, bytes]:
     """OSQP's embedded C sources (name -> text) as compiled here: patched (see above)."""
     out = {c.name: c.read_bytes() for c in sorted((osqp_sources() / "src").glob("*.c"))}
     if out.get(_PATCH_FILE, b"").count(_PATCH_OLD) == 1:
         out[_PATCH_FILE] = out[_PATCH_FILE].replace(_PATCH_OLD, _PATCH_NEW)
+    text = out.get(_NORM_FILE, b"")
+    if all(text.count(old) == 1 for old, _ in _NORM_RENAME):
+        for old, new in _NORM_RENAME:
+            text = text.replace(old, new)
+        out[_NORM_FILE] = text + _NORM_BODY
+    text = out.get(_FUSE_FILE, b"")
+    if all(text.count(old) == 1 for old, _ in _FUSE_SUBST):
+        for old, new in _FUSE_SUBST:
+            text = text.replace(old, new)
+        out[_FUSE_FILE] = text
     return out
 
 
@@ -206,9 +329,13 @@ def _build(settings) -> Path:
             _generate(settings, gen)
         except Exception as exc:  # noqa: BLE001 - codegen failure = backend unavailable
             raise BuildError(f"OSQP codegen failed: {exc}") from exc
+        try:  # straight-line KKT solves for the generated patterns (kkt_codegen.py)
+            kkt = kkt_codegen.write(gen, PREFIXES)
+        except ValueError as exc:
+            raise BuildError(f"KKT solve generation failed: {exc}") from exc
         h = hashlib.sha256()
         _hash_files(h, sorted(gen.glob("*workspace.*")), strip_comments=True)
-        _hash_files(h, [HERE / "mpc_fleet.c", HERE / "mpc_fleet.h"])
+        _hash_files(h, [HERE / "mpc_fleet.c", HERE / "mpc_fleet.h", kkt])
         _hash_osqp(h)
         h.update(" ".join([cc, *CFLAGS]).encode())
         h.update(_target_id(cc).encode())
@@ -222,7 +349,8 @@ def _build(settings) -> Path:
                "-I", str(src / "inc" / "private")]
         out = gen / "fleet.so"
         _run([cc, *CFLAGS, "-shared", *inc, str(HERE / "mpc_fleet.c"),
-              *[str(gen / f"{p}workspace.c") for p in PREFIXES], *map(str, objs), "-o", str(out),
+              *[str(gen / f"{p}workspace.c") for p in PREFIXES], str(kkt), *map(str, objs),
+              "-o", str(out),
               "-lm"])
         tmp_final = BUILD_ROOT / f".fleet-{key}-{uuid.uuid4().hex}.so"
         shutil.move(str(out), tmp_final)
