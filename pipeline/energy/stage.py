@@ -7,12 +7,18 @@ per vehicle per powertrain, one partition per scenario) and ``DIR/fleet.parquet`
 How the work is cut and why
 ---------------------------
 * A task is one scenario's chunk of ``energy.vehicles_per_task`` consecutive arrivals. The
-  task gets only the scenario id, the chunk's vehicle ids and their time window, and reads its
-  own rows from the scenario's partition (Parquet filters on ``vehicle_id`` and ``time_s``,
-  the latter skipping row groups), so trajectories never travel through the scheduler and the
-  driver never holds more than the id and time columns of one scenario. Chunks
-  of hundreds of vehicles keep dask's per-task overhead (~1 ms) negligible against the
+  task gets only the scenario id and the chunk's vehicle ids, and reads its rows from the
+  scenario's partition, so trajectories never travel through the scheduler and the driver never
+  holds more than the id and time columns of one scenario. A worker reads the *whole* partition
+  once, groups it by vehicle and keeps it for the scenario's next chunks (:func:`pipeline.energy.trajectories.scenario_rows`,
+  one scenario per process; chunks are submitted in scenario order): trajectory row groups
+  are large, so a filtered read per chunk decoded most of the file every time (measured on a
+  1 h scenario of 2000 vehicles: 0.18 s for the whole file, 5 x 0.16 s filtered). Chunks of
+  hundreds of vehicles keep dask's per-task overhead (~1 ms) negligible against the
   per-vehicle model time.
+* The input checks run over a whole chunk in one numpy pass (:mod:`pipeline.energy.batch`);
+  any vehicle with a flagged sample goes through ``build_cycle`` on its own, so its status is
+  exactly the one that function gives. Rows are built in arrays, one table per chunk.
 * Each worker process loads each FMU once (``_RUNNERS``, a per-process cache keyed by runner,
   FMU path and file mtime) and reuses the instance for every vehicle; the runner resets the
   model between cycles. Instances are never freed: fmpy's ``freeInstance`` unloads the shared
@@ -67,10 +73,11 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from pipeline import store
 from pipeline.energy import status as st
+from pipeline.energy.batch import build_cycles
+from pipeline.energy.trajectories import scenario_rows
 from pipeline.energy.cycle import CycleRules, build_cycle
 from pipeline.errors import CorruptPartitionError, FmuCheckError, InputError, StaleError
 from pipeline.provenance import Fingerprint, code_version, config_keys, describe_change, file_sha256
@@ -83,20 +90,6 @@ CONNECT_TIMEOUT_S = 10  # a wrong --scheduler fails in seconds, not after dask's
 _RESULT_KEYS = ("distance_m", "duration_s", "fuel_l", "electricity_kwh", "soc_delta",
                 "fuel_soc_corrected_l", "energy_mj", "max_trace_error_mps")
 
-_TRAJECTORY_COLUMNS = ["vehicle_id", "time_s", "position_m", "speed_mps", "accel_mps2",
-                       "driver"]
-# Trajectories written by another tool may lack the stored acceleration: its check is skipped.
-_OPTIONAL_COLUMNS = {"accel_mps2"}
-
-
-def _columns_to_read(path: Path) -> list[str]:
-    try:
-        names = set(pq.read_schema(path).names)
-    except Exception:  # noqa: BLE001 - a damaged file is reported by the read itself
-        return _TRAJECTORY_COLUMNS
-    return [c for c in _TRAJECTORY_COLUMNS if c in names or c not in _OPTIONAL_COLUMNS]
-
-
 @dataclass(frozen=True)
 class ChunkTask:
     """One unit of dask work: a scenario's chunk of vehicles, described by reference only."""
@@ -107,9 +100,8 @@ class ChunkTask:
     rules: CycleRules
     fmu_paths: tuple[tuple[str, str], ...]  # (powertrain, FMU path), in output order
     runner: str = DEFAULT_RUNNER
-    # Every row of these vehicles lies in this time window; a filter on it lets Parquet skip
-    # row groups (trajectories are written in time order), so a task reads about its own
-    # share of the partition rather than all of it.
+    # Every row of these vehicles lies in this time window (informative: a worker reads the
+    # whole partition once for all of the scenario's chunks, see the module docs).
     time_window_s: tuple[float, float] = (-math.inf, math.inf)
     # Powertrains run step by step by pipeline.energy.generic_fmu (name -> PowertrainSpec);
     # the others use ``runner`` (our whole-cycle interface).
@@ -187,30 +179,6 @@ def _drop_runner(spec, fmu_path: str) -> None:
         del _RUNNERS[key]
 
 
-def _read_chunk(task: ChunkTask) -> pa.Table:
-    path = store.partition_path(Path(task.out_dir), "trajectories", task.scenario_id)
-    filters = [("vehicle_id", "in", list(task.vehicle_ids))]
-    lo_s, hi_s = task.time_window_s
-    if math.isfinite(lo_s):
-        filters.append(("time_s", ">=", lo_s))
-    if math.isfinite(hi_s):
-        filters.append(("time_s", "<=", hi_s))
-    # Dictionary-decoded strings cost more than the rest of the read together.
-    try:
-        table = pq.read_table(path, columns=_columns_to_read(path), filters=filters,
-                              read_dictionary=["vehicle_id", "driver"],
-                              page_checksum_verification=True)
-    except FileNotFoundError:
-        raise
-    except Exception:
-        reason = store.verify_file(path)
-        if reason is None:
-            raise
-        # The driver moves the file aside (the worker's retries must still find it).
-        raise CorruptPartitionError(path, reason) from None
-    return table.unify_dictionaries().combine_chunks()
-
-
 def _vehicle_control_volumes(task: ChunkTask) -> dict[str, CycleRules] | None:
     """On a user's network each vehicle has its own control volume on its own route (the
     traffic stage's ``vehicles`` dataset, schema.VEHICLES); None on the single-lane road."""
@@ -222,29 +190,6 @@ def _vehicle_control_volumes(task: ChunkTask) -> dict[str, CycleRules] | None:
                                               cv_end_m=r.cv_end_m,
                                               road_length_m=r.route_length_m)
             for r in veh.itertuples() if math.isfinite(r.cv_start_m)}
-
-
-def _group_rows(table: pa.Table) -> dict[str, np.ndarray]:
-    """Row indices of each vehicle, in time order."""
-    if table.num_rows == 0:
-        return {}
-    col = table.column("vehicle_id").chunk(0)
-    codes = col.indices.to_numpy(zero_copy_only=False)
-    # Rows arrive in time order; a stable sort on the vehicle code alone keeps it, and a
-    # vehicle whose rows do not is sorted on its own below (cheaper than a full lexsort).
-    order = np.argsort(codes, kind="stable")
-    sorted_codes = codes[order]
-    starts = np.flatnonzero(np.r_[True, sorted_codes[1:] != sorted_codes[:-1]])
-    stops = np.r_[starts[1:], len(order)]
-    names = col.dictionary.to_pylist()
-    t = table.column("time_s").to_numpy()
-    rows = {}
-    for s, e in zip(starts, stops):
-        idx = order[s:e]
-        if np.any(np.diff(t[idx]) < 0):
-            idx = idx[np.argsort(t[idx], kind="stable")]
-        rows[names[sorted_codes[s]]] = idx
-    return rows
 
 
 def _empty_result() -> dict[str, float]:
@@ -283,36 +228,63 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
             _get_generic(generic[powertrain])
         else:
             _get_runner(task.runner, fmu_path, powertrain, powertrain not in task.declared)
-    table = _read_chunk(task)
-    rows = _group_rows(table)
+    scen = scenario_rows(Path(task.out_dir), task.scenario_id)
+    rows = scen.rows
     own_cv = _vehicle_control_volumes(task)
-    t_all = table.column("time_s").to_numpy()
-    x_all = table.column("position_m").to_numpy()
-    v_all = table.column("speed_mps").to_numpy()
-    a_all = (table.column("accel_mps2").to_numpy(zero_copy_only=False)
-             if "accel_mps2" in table.column_names else None)
-    if table.num_rows:
-        drv = table.column("driver").chunk(0)
-        driver_names = drv.dictionary.to_pylist() + [""]  # last entry: a missing driver
-        driver_codes = drv.indices.fill_null(len(driver_names) - 1).to_numpy()
+    driver_names, driver_codes = scen.driver_names, scen.driver_codes
 
-    cols: dict[str, list] = {name: [] for name in ENERGY.names}
+    # Per vehicle: its driver and either a status (no rows, off route) or its cycle's place
+    # in the batch below. The batch holds the cycled vehicles' rows one after the other (one
+    # gather per column instead of four per vehicle).
+    n_pt = len(task.fmu_paths)
+    drivers: list[str] = []
+    early: list[st.RowStatus | None] = []
+    batch_idx, batch_rules = [], []
     for vid in task.vehicle_ids:
         idx = rows.get(vid)
         if idx is None:
-            outcome, driver = None, ""
-            status = st.Reason.NO_ROWS()
-        else:
-            driver = driver_names[driver_codes[idx[0]]]
-            rules = task.rules if own_cv is None else own_cv.get(vid)
-            if rules is None:
-                outcome, status = None, st.Reason.OFF_ROUTE()
-            else:
-                outcome = build_cycle(t_all[idx], x_all[idx], v_all[idx], rules,
-                                      None if a_all is None else a_all[idx])
-                status = outcome.status
-        for powertrain, fmu_path in task.fmu_paths:
-            res, row_status = _empty_result(), status
+            drivers.append("")
+            early.append(st.Reason.NO_ROWS())
+            continue
+        drivers.append(driver_names[driver_codes[idx[0]]])
+        rules = task.rules if own_cv is None else own_cv.get(vid)
+        if rules is None:
+            early.append(st.Reason.OFF_ROUTE())
+            continue
+        early.append(None)
+        batch_idx.append(idx)
+        batch_rules.append(rules)
+    outcomes = iter(())
+    if batch_idx:
+        perm = np.concatenate(batch_idx)
+        stops = np.cumsum([len(i) for i in batch_idx])
+        starts = stops - np.array([len(i) for i in batch_idx])
+
+        a = None if scen.accel_mps2 is None else scen.accel_mps2[perm]
+        outcomes = iter(build_cycles(scen.time_s[perm], scen.position_m[perm],
+                                     scen.speed_mps[perm], a, starts, stops, batch_rules,
+                                     build_one=build_cycle))
+
+    n_out = len(task.vehicle_ids) * n_pt
+    figures = np.full((n_out, len(_RESULT_KEYS)), np.nan)
+    statuses: list[str] = []
+    formatted: dict[st.RowStatus, str] = {}  # most rows share a handful of statuses
+
+    def text(status: st.RowStatus) -> str:
+        try:
+            return formatted[status]
+        except KeyError:
+            return formatted.setdefault(status, status.format())
+        except TypeError:  # unhashable values: format each time
+            return status.format()
+
+    limit = task.rules.max_trace_error_mps
+    for k_v, status in enumerate(early):
+        outcome = next(outcomes) if status is None else None
+        if outcome is not None:
+            status = outcome.status
+        for k_p, (powertrain, fmu_path) in enumerate(task.fmu_paths):
+            row_status = status
             if outcome is not None and outcome.ok:
                 cyc = outcome.cycle
                 gspec = generic.get(powertrain)
@@ -320,8 +292,9 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                     model = _get_generic(gspec) if gspec is not None else _get_runner(
                         task.runner, fmu_path, powertrain, powertrain not in task.declared)
                     out = model.run_cycle(cyc.speed_mps, cyc.dt_s, warmup_s=cyc.warmup_s)
-                    row_status, res = _judge(powertrain, out, task.rules.max_trace_error_mps,
+                    row_status, res = _judge(powertrain, out, limit,
                                              trace_known=gspec is None or bool(gspec.speed_output))
+                    figures[k_v * n_pt + k_p] = [res[k] for k in _RESULT_KEYS]
                 except FmuCheckError:  # the FMU file changed under the run and is broken
                     raise
                 except Exception as exc:  # one vehicle's model failure must not stop the run
@@ -329,18 +302,22 @@ def evaluate_chunk(task: ChunkTask) -> pa.Table:
                         _drop_runner(gspec if gspec is not None else task.runner, fmu_path)
                     row_status = st.Reason.MODEL_ERROR(
                         powertrain=powertrain, error=f"{type(exc).__name__}: {exc}")
-            dist_m = res["distance_m"]
-            per100 = 1e5 / dist_m if dist_m > 0 else math.nan
-            cols["scenario_id"].append(task.scenario_id)
-            cols["vehicle_id"].append(vid)
-            cols["driver"].append(driver)
-            cols["powertrain"].append(powertrain)
-            for k in _RESULT_KEYS:
-                cols[k].append(res[k])
-            cols["fuel_l_per_100km"].append(res["fuel_soc_corrected_l"] * per100)
-            cols["electricity_kwh_per_100km"].append(res["electricity_kwh"] * per100)
-            cols["status"].append(row_status.format())
-    return pa.table(cols, schema=ENERGY)
+                    figures[k_v * n_pt + k_p] = np.nan
+            statuses.append(text(row_status))
+
+    cols: dict[str, Any] = {k: figures[:, j] for j, k in enumerate(_RESULT_KEYS)}
+    dist_m = cols["distance_m"]
+    # Element-wise the same IEEE operations as 1e5 / d (d > 0, else NaN) times the figure.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per100 = np.where(dist_m > 0, 1e5 / dist_m, np.nan)
+    cols["fuel_l_per_100km"] = cols["fuel_soc_corrected_l"] * per100
+    cols["electricity_kwh_per_100km"] = cols["electricity_kwh"] * per100
+    cols["scenario_id"] = [task.scenario_id] * n_out
+    cols["vehicle_id"] = [vid for vid in task.vehicle_ids for _ in range(n_pt)]
+    cols["driver"] = [d for d in drivers for _ in range(n_pt)]
+    cols["powertrain"] = [p for p, _ in task.fmu_paths] * len(task.vehicle_ids)
+    cols["status"] = statuses
+    return pa.table({name: cols[name] for name in ENERGY.names}, schema=ENERGY)
 
 
 # ---- driver side -------------------------------------------------------------------------
@@ -369,12 +346,21 @@ def _plan_chunks(out_dir: Path, scenario_id: str, per_task: int) -> tuple[list[_
     times = t.column("time_s")
     # A NaN time would fall outside any window filter and hide the defect from validation.
     windowed = times.null_count == 0 and not pc.any(pc.is_nan(times)).as_py()
-    frame = pd.DataFrame({"code": vid.indices.fill_null(-1).to_numpy(),
-                          "t": times.to_numpy(zero_copy_only=False)})
-    span = frame[frame["code"] >= 0].groupby("code")["t"].agg(["min", "max"])
+    codes = vid.indices.fill_null(-1).to_numpy()
+    t_all = times.to_numpy(zero_copy_only=False)
+    keep = codes >= 0
+    codes, t_all = codes[keep], t_all[keep]
+    # Each vehicle's first and last time, NaN-skipping like pandas' groupby min/max (fmin/fmax
+    # from NaN: a vehicle whose times are all NaN keeps NaN), in one unbuffered pass each.
+    n_codes = len(vid.dictionary)
+    t_min = np.full(n_codes, np.nan)
+    t_max = np.full(n_codes, np.nan)
+    np.fmin.at(t_min, codes, t_all)
+    np.fmax.at(t_max, codes, t_all)
+    present = np.flatnonzero(np.bincount(codes, minlength=n_codes) > 0)
     names = vid.dictionary.to_pylist()
-    ids = [names[c] for c in span.index]
-    t_min, t_max = span["min"].to_numpy(), span["max"].to_numpy()
+    ids = [names[c] for c in present]
+    t_min, t_max = t_min[present], t_max[present]
     order = sorted(range(len(ids)), key=lambda i: (t_min[i], ids[i]))
     chunks = []
     for k in range(0, len(order), per_task):
