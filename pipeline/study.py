@@ -74,10 +74,14 @@ def _insensitive(history: list[tuple[float, float]], knee_mps: float = 0.0) -> b
     if len(history) < 2:
         return False
     (v0, c0), (v1, c1) = history[-2], history[-1]
-    if (v0 > knee_mps) != (v1 > knee_mps):
+    if (v0 > knee_mps) != (v1 > knee_mps) or v0 == v1:
         return False
-    predicted = abs((1.0 + c0) * (v0 / v1 - 1.0))  # T ~ 1 / v
-    return predicted > 0 and abs(c1 - c0) < INSENSITIVE_SHARE * predicted
+    # The drop of the travel-time change that T ~ 1 / v predicts for this speed change, and the
+    # drop measured, both signed: a change the wrong way (faster CAVs, slower fleet) is noise,
+    # not a response (measured, 1 h at 2000 veh/h, 40 % MPC: +2.3 % at 26.2 m/s, +4.6 % at
+    # 27.1 m/s; the fleet's flow is set by the CAVs' gaps there, not their speed).
+    predicted = (1.0 + c0) * (1.0 - v0 / v1)
+    return (c0 - c1) / predicted < INSENSITIVE_SHARE
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,6 +43,12 @@ def test_search_recognises_a_travel_time_that_ignores_the_cav_speed():
     # a response close to 1/v scaling is sensitive
     assert not _insensitive([(24.587, 0.05), (25.865, 0.0)])
     assert not _insensitive([(24.587, 0.05)])
+    # the same response slowing down
+    assert not _insensitive([(25.865, 0.0), (24.587, 0.05)])
+    # measured, 1 h, 2000 veh/h, 40 % MPC: faster CAVs, a *slower* fleet (noise around a
+    # travel time the CAVs' speed does not set); a large change, but the wrong way
+    assert _insensitive([(26.20, 0.023), (27.07, 0.046)])
+    assert _insensitive([(27.07, 0.046), (26.20, 0.023)])
 
 
 def test_too_fast_above_the_knee_jumps_to_the_knee():
