@@ -18,6 +18,24 @@ def data_dir() -> Path:
     return DATA
 
 
+@pytest.fixture(scope="session")
+def recording():
+    """(settings, recording) of every fleet call in 10 s of a real SUMO run at 2000 veh/h with
+    50 % MPC CAVs through the compiled backend; replays read it, never change it."""
+    from pipeline.config import load_workflow, mpc_settings
+    from pipeline.control.mpc.native import NativeFleet
+    from pipeline.control.mpc.replay import RecordingFleet
+    from pipeline.traffic.scenario import Scenario
+    from pipeline.traffic.sim import run_scenario
+
+    wf = load_workflow(None, ["study.duration_s=10"])
+    settings = mpc_settings(wf)
+    fleet = RecordingFleet(NativeFleet(settings))
+    run = run_scenario(wf, Scenario(2000.0, 0.5, 1, "mpc", wf.cav.max_speed_mps), fleet=fleet)
+    assert run.collisions == 0 and run.sumo_interventions == 0
+    return settings, fleet.recording
+
+
 def pytest_configure(config):
     # Tests never need a display; keep matplotlib off any GUI backend.
     os.environ.setdefault("MPLBACKEND", "Agg")

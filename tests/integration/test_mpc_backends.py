@@ -62,18 +62,6 @@ def test_status_codes_agree_with_the_c_header():
         assert mode.code == consts[key]
 
 
-@pytest.fixture(scope="module")
-def recording():
-    from pipeline.traffic.sim import run_scenario
-
-    wf = load_workflow(None, ["study.duration_s=10"])
-    settings = mpc_settings(wf)
-    fleet = RecordingFleet(NativeFleet(settings))
-    run = run_scenario(wf, Scenario(2000.0, 0.5, 1, "mpc", wf.cav.max_speed_mps), fleet=fleet)
-    assert run.collisions == 0 and run.sumo_interventions == 0
-    return settings, fleet.recording
-
-
 class _Enough(Exception):
     """Raised by _RecordUntil to end the run once enough is recorded."""
 

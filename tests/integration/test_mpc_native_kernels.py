@@ -14,24 +14,9 @@ import ctypes
 import sys
 
 import numpy as np
-import pytest
 
-from pipeline.config import load_workflow, mpc_settings
 from pipeline.control.mpc.native import NativeFleet
-from pipeline.control.mpc.replay import RecordingFleet, replay
-from pipeline.traffic.scenario import Scenario
-
-
-@pytest.fixture(scope="module")
-def recording():
-    from pipeline.traffic.sim import run_scenario
-
-    wf = load_workflow(None, ["study.duration_s=10"])
-    settings = mpc_settings(wf)
-    fleet = RecordingFleet(NativeFleet(settings))
-    run = run_scenario(wf, Scenario(2000.0, 0.5, 1, "mpc", wf.cav.max_speed_mps), fleet=fleet)
-    assert run.collisions == 0 and run.sumo_interventions == 0
-    return settings, fleet.recording
+from pipeline.control.mpc.replay import replay
 
 
 def test_straight_line_kkt_solves_and_fused_update_are_bit_identical_to_osqps(recording):
