@@ -350,7 +350,10 @@ def update_manifest(root: Path, partitions: dict[str, Fingerprint | None] | None
             parts.pop(rel, None)
         else:
             parts[rel] = json.loads(fp.to_json())
-    write_json_atomic(m, manifest_path(root))
+    # Compact: json's C encoder only runs without indent; the pure-Python indented one took
+    # 0.24 s per write of a 1.6 MB manifest (one seed of the paper grid), and the manifest is
+    # rewritten after every partition (measured: 75 s of a 6.6 min energy stage).
+    write_json_atomic(m, manifest_path(root), indent=None)
     return m
 
 
@@ -368,12 +371,12 @@ def versions() -> dict[str, str]:
     return out
 
 
-def write_json_atomic(obj: Any, path: Path) -> None:
+def write_json_atomic(obj: Any, path: Path, indent: int | None = 2) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path(path)
     try:
-        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+        tmp.write_text(json.dumps(obj, indent=indent, sort_keys=True, default=str) + "\n")
         os.replace(tmp, path)
     finally:
         if tmp.exists():

@@ -47,6 +47,7 @@ import pyarrow.parquet as pq
 
 from pipeline import store
 from pipeline.config import Workflow
+from pipeline.errors import CorruptPartitionError
 from pipeline.traffic import stage as traffic_stage
 from pipeline.traffic.scenario import Scenario, scenarios_of
 
@@ -142,12 +143,28 @@ def _copy_accepted(wf: Workflow, search_dir: Path, out_dir: Path, trial: Trial,
     # The copy's fingerprint names the grid scenario at the tuned speed, so that a stale
     # check (or --rerun-stale) of the main dataset sees the grid point it stands for.
     fp = traffic_stage.fingerprint(wf, Scenario(**{**dataclasses.asdict(trial)}))
-    src = store.partition_path(search_dir, "trajectories", trial.scenario_id)
-    store.write_partition(out_dir, "trajectories", grid_id, store.read_table(src), fp)
-    row = store.read_table(traffic_stage._scenario_row_path(search_dir, trial.scenario_id))
-    row = row.set_column(0, "scenario_id", pa.array([grid_id]))
-    store.write_table_atomic(row, traffic_stage._scenario_row_path(out_dir, grid_id), fp)
+    dst = store.partition_path(out_dir, "trajectories", grid_id)
+    dst_row = traffic_stage._scenario_row_path(out_dir, grid_id)
+    # Every study run replays the search and lands here again: a copy already made of this
+    # trial (same fingerprint: same settings, code and tuned speed; runs are deterministic) is
+    # kept, not rewritten (a 1 h partition is ~15 MB; the paper grid has 630 of them).
+    if not (_has_fingerprint(dst, fp) and _has_fingerprint(dst_row, fp)):
+        src = store.partition_path(search_dir, "trajectories", trial.scenario_id)
+        store.write_partition(out_dir, "trajectories", grid_id, store.read_table(src), fp)
+        row = store.read_table(traffic_stage._scenario_row_path(search_dir, trial.scenario_id))
+        row = row.set_column(0, "scenario_id", pa.array([grid_id]))
+        store.write_table_atomic(row, dst_row, fp)
     store.update_manifest(out_dir, traffic_stage._partition_entries(grid_id, fp))
+
+
+def _has_fingerprint(path: Path, fp) -> bool:
+    """Whether ``path`` exists with fingerprint ``fp`` (a damaged footer quarantines it: False)."""
+    if not path.exists():
+        return False
+    try:
+        return store.read_fingerprint(path) == fp
+    except CorruptPartitionError:
+        return False
 
 
 def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = None,
