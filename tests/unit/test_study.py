@@ -96,3 +96,38 @@ def test_traffic_batches_start_with_the_costliest_scenarios():
     # half the flow, half the vehicles
     assert order == ["f2000_p070_s1_mpc", "f1000_p070_s1_mpc", "f2000_p100_s1_mpc",
                      "f2000_p070_s1_acc", "f0500_p000_s1_human"]
+
+
+def test_an_accepted_copy_with_its_fingerprint_is_kept_and_a_stale_one_rewritten(tmp_path):
+    from dataclasses import asdict
+
+    import pyarrow as pa
+
+    from pipeline import store
+    from pipeline.config import load_workflow
+    from pipeline.study import _copy_accepted
+    from pipeline.traffic import stage
+
+    wf = load_workflow(None, [])
+    trial = Trial(2000.0, 0.7, 1, "mpc", 21.5)
+    grid_id = "f2000_p070_s1_mpc"
+    search, out = tmp_path / "normalisation", tmp_path
+    fp = stage.fingerprint(wf, trial)
+    store.write_partition(search, "trajectories", trial.scenario_id,
+                          pa.table({"time_s": [0.0, 0.1], "speed_mps": [20.0, 20.1]}), fp)
+    store.write_table_atomic(pa.table({"scenario_id": [trial.scenario_id], "x": [1.0]}),
+                             stage._scenario_row_path(search, trial.scenario_id), fp)
+    _copy_accepted(wf, search, out, trial, grid_id)
+    dst = store.partition_path(out, "trajectories", grid_id)
+    row = stage._scenario_row_path(out, grid_id)
+    assert store.read_table(row).column("scenario_id").to_pylist() == [grid_id]
+    first = (dst.stat().st_ino, dst.stat().st_mtime_ns, row.stat().st_ino)
+    _copy_accepted(wf, search, out, trial, grid_id)  # a study rerun: same trial, same code
+    assert (dst.stat().st_ino, dst.stat().st_mtime_ns, row.stat().st_ino) == first
+    # a copy made under other settings (another fingerprint) is replaced
+    other = stage.fingerprint(load_workflow(None, ["road.boundary_m=400"]), trial)
+    store.write_partition(out, "trajectories", grid_id, pa.table({"time_s": [9.0]}), other)
+    _copy_accepted(wf, search, out, trial, grid_id)
+    assert store.read_fingerprint(dst) == stage.fingerprint(wf, Scenario(**asdict(trial)))
+    assert store.read_table(dst).column("time_s").to_pylist() == [0.0, 0.1]
+    assert store.read_json(out / "manifest.json")["partitions"]
