@@ -233,9 +233,11 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
         elif ok:
             note = ""
         elif _insensitive(history[sid], knee[(sc.flow_vph, sc.seed)]):
+            why = ("CAVs held by slower vehicles ahead on the single lane" if best_c < 0 else
+                   "the fleet is slower than all-human at every CAV speed tried; seen near "
+                   "capacity, 2000 veh/h with 10-50 % MPC CAVs")
             note = (f"closest {best_c:+.1%} after {len(history[sid])} trial(s); the fleet's "
-                    "travel time does not respond to the CAV speed (CAVs held by slower "
-                    "vehicles ahead on the single lane)")
+                    f"travel time does not respond to the CAV speed ({why})")
         elif any(v in (n.speed_min_mps, n.speed_max_mps) for v, _ in history[sid]):
             note = f"closest {best_c:+.1%} after {len(history[sid])} trial(s); speed bound reached"
         else:
