@@ -4,10 +4,11 @@ run over a whole chunk's arrays in a few numpy calls instead of ~25 calls per ve
 The result is the same as calling :func:`pipeline.energy.cycle.build_cycle` on every vehicle
 (a test compares the two on clean and corrupt traces):
 
-* the element-wise quantities of checks 1-6 (finite values, time steps, speed bounds, speed
-  changes, stored acceleration, position residuals) are computed on the concatenated arrays with
-  exactly the float64 operations ``validate_trace`` applies to one vehicle's slice, so each
-  element has the same value; differences that straddle two vehicles are ignored;
+* the element-wise tests of checks 1-6 (finite values, time steps, speed bounds, speed
+  changes, stored acceleration, position residuals) run on the concatenated arrays, checks 2
+  and 4-6 through the same functions of :mod:`pipeline.energy.cycle` that ``validate_trace``
+  uses on one vehicle's slice, so each element gets the same verdict; differences that straddle
+  two vehicles are ignored;
 * a vehicle with no flagged element passes every check, so ``validate_trace`` would return
   ``None`` for it: ``build_cycle(..., checked=True)`` goes straight to the control-volume
   clipping;
@@ -20,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.energy.cycle import (ACCEL_TOL_MPS2, POSITION_TOL_M, _DT_REL_TOL, CycleOutcome,
-                                   CycleRules, build_cycle)
+from pipeline.energy.cycle import (CycleOutcome, CycleRules, accel_mismatch,
+                                   accel_out_of_bounds, build_cycle, position_off, step_off_grid)
 
 # The fields the checks read; per-vehicle rules (own control volumes) may differ only in others.
 _CHECK_FIELDS = ("dt_s", "speed_max_mps", "accel_min_mps2", "accel_max_mps2")
@@ -37,17 +38,14 @@ def _flagged(t, x, v, a, starts: np.ndarray, stops: np.ndarray,
     if a is not None:
         bad_sample |= ~np.isfinite(a)
     bad_sample |= (v < 0) | (v > rules.speed_max_mps)
-    # Checks 2, 4, 5, 6 on differences k -> k+1 (index k of the diff arrays).
-    step = np.diff(t)
-    bad_diff = (step <= 0) | (np.abs(step - dt) > _DT_REL_TOL * dt)
+    # Checks 2, 4, 5, 6 on differences k -> k+1 (index k of the diff arrays), with the very
+    # element-wise tests the per-vehicle checks use.
+    bad_diff = step_off_grid(np.diff(t), dt)
     dvdt = np.diff(v) / dt
-    bad_diff |= (dvdt < rules.accel_min_mps2) | (dvdt > rules.accel_max_mps2)
+    bad_diff |= accel_out_of_bounds(dvdt, rules)
     if a is not None:
-        bad_diff |= np.abs(a[1:] - dvdt) > ACCEL_TOL_MPS2
-    dx = np.diff(x)
-    r = dx - 0.5 * dt * (v[1:] + v[:-1])
-    lo = np.where(v[1:] == 0.0, -0.5 * dt * v[:-1], 0.0) - POSITION_TOL_M
-    bad_diff |= (dx < 0) | (r > POSITION_TOL_M) | (r < lo)
+        bad_diff |= accel_mismatch(a[1:], dvdt)
+    bad_diff |= position_off(np.diff(x), v, dt)
     # Differences that cross from one vehicle to the next belong to neither.
     if n > 1:
         boundary = stops[:-1] - 1

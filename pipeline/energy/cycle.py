@@ -212,13 +212,38 @@ def _first(mask: np.ndarray) -> int:
     return int(np.argmax(mask))
 
 
+# The element-wise tests of checks 2, 4, 5 and 6, on the differences k -> k+1. The checks
+# below name a trace's first defect; pipeline.energy.batch applies the same functions to a
+# whole chunk at once to find the traces with none (one definition, so the two cannot drift).
+def step_off_grid(step: np.ndarray, dt_s: float) -> np.ndarray:
+    """Time steps that are not positive or not ``dt_s`` within the tolerance."""
+    return (step <= 0) | (np.abs(step - dt_s) > _DT_REL_TOL * dt_s)
+
+
+def accel_out_of_bounds(dvdt: np.ndarray, rules: CycleRules) -> np.ndarray:
+    return (dvdt < rules.accel_min_mps2) | (dvdt > rules.accel_max_mps2)
+
+
+def accel_mismatch(a_next: np.ndarray, dvdt: np.ndarray) -> np.ndarray:
+    """Stored accelerations (at k+1) that are not the speed change within the tolerance."""
+    return np.abs(a_next - dvdt) > ACCEL_TOL_MPS2
+
+
+def position_off(dx: np.ndarray, v: np.ndarray, dt_s: float) -> np.ndarray:
+    """Position steps that go back or are not SUMO's ballistic update within the tolerance."""
+    r = dx - 0.5 * dt_s * (v[1:] + v[:-1])
+    # A stop inside the step (ballistic update) covers between 0 and the trapezoid.
+    lo = np.where(v[1:] == 0.0, -0.5 * dt_s * v[:-1], 0.0) - POSITION_TOL_M
+    return (dx < 0) | (r > POSITION_TOL_M) | (r < lo)
+
+
 def _check_time(t: np.ndarray, dt_s: float) -> RowStatus | None:
     step = np.diff(t)
     tol = _DT_REL_TOL * dt_s
     if (step <= 0).any():
         i = _first(step <= 0)
         return Reason.TIME_NOT_INCREASING(t=float(t[i + 1]))
-    off = np.abs(step - dt_s) > tol
+    off = step_off_grid(step, dt_s)
     if off.any():
         i = _first(off)
         # A whole number of missing steps is a gap (dropped samples); anything else means
@@ -243,13 +268,13 @@ def _check_speed(t, v, rules: CycleRules) -> RowStatus | None:
 
 def _check_accel(t, v, a, rules: CycleRules) -> RowStatus | None:
     dvdt = np.diff(v) / rules.dt_s
-    out = (dvdt < rules.accel_min_mps2) | (dvdt > rules.accel_max_mps2)
+    out = accel_out_of_bounds(dvdt, rules)
     if out.any():
         i = _first(out)
         return Reason.ACCEL_BOUND(dvdt=float(dvdt[i]), lo=float(rules.accel_min_mps2),
                                   hi=float(rules.accel_max_mps2), t=float(t[i + 1]))
     if a is not None:
-        off = np.abs(a[1:] - dvdt) > ACCEL_TOL_MPS2
+        off = accel_mismatch(a[1:], dvdt)
         if off.any():
             i = _first(off)
             return Reason.ACCEL_MISMATCH(accel=float(a[i + 1]), dvdt=float(dvdt[i]),
@@ -263,10 +288,7 @@ def _check_position(t, x, v, dt_s: float) -> RowStatus | None:
         i = _first(dx < 0)
         return Reason.POSITION_DECREASING(dx=float(-dx[i]), t=float(t[i + 1]))
     expected = 0.5 * dt_s * (v[1:] + v[:-1])
-    r = dx - expected
-    # A stop inside the step (ballistic update) covers between 0 and the trapezoid.
-    lo = np.where(v[1:] == 0.0, -0.5 * dt_s * v[:-1], 0.0) - POSITION_TOL_M
-    bad = (r > POSITION_TOL_M) | (r < lo)
+    bad = position_off(dx, v, dt_s)
     if bad.any():
         i = _first(bad)
         return Reason.POSITION_JUMP(dx=float(dx[i]), expected=float(expected[i]),
