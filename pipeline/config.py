@@ -144,8 +144,20 @@ class HumanConfig:
                                      doc="w99: start-up delay of a stopped driver, uniform "
                                          "per driver from this")
     start_reaction_max_s: float = _f(1.5, lo=0.0, hi=5.0, doc="... to this")
-    start_speed_mps: float = _f(1.0, lo=0.0, hi=10.0,
-                                doc="w99: below this speed the start-up delay applies")
+    stand_speed_mps: float = _f(1.0, lo=0.0, hi=10.0,
+                                doc="w99: a driver slower than this stands: it creeps at most "
+                                    "this fast until it starts (start_rule leader), or sees "
+                                    "with its start-up delay (speed)")
+    start_speed_mps: float = _f(1.5, lo=0.0, hi=10.0,
+                                doc="w99 (start_rule leader): a leader faster than this has "
+                                    "departed")
+    # "leader": a standing driver moves off its start-up delay after its leader departed
+    # (slow-to-start); "speed": below stand_speed_mps the start-up delay replaces the
+    # perception delay (the first version; docs/calibration.md "The jam's shape").
+    start_rule: str = _f("leader", choices=("leader", "speed"),
+                         doc="w99: start-up delay counted from the leader's departure "
+                             "(leader) or used as the perception delay of a standing driver "
+                             "(speed, the first version)")
     anticipation: bool = _f(False, doc="w99: drivers extrapolate what they perceived over "
                                        "their delay (Treiber, Kesting, Helbing 2006)")
     # Regime f (following): "cc7" = the oscillation acceleration +-CC7 towards the leader's

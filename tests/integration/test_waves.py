@@ -121,11 +121,12 @@ def test_new_model_disturbance_grows_to_stop_and_go_travelling_upstream(w99_plat
     assert _front_speed_kmh(ts, xs, vs) > 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 18, open (docs/calibration.md): with regime f at "
-                   "+-CC7 the disturbance stays a narrow stop pulse (each driver stands ~0.3 s) "
-                   "that travels upstream at ~40 km/h instead of widening into a jam whose "
-                   "front moves at the empirical 10-25 km/h")
 def test_new_model_jam_front_travels_at_an_empirical_speed(w99_platoon):
+    # The stopped drivers move off one start-up delay after their leader departed
+    # (slow-to-start, docs/calibration.md "The jam's shape"), so the line where they start
+    # again moves upstream at a measured stop-and-go speed. With the first version's rule
+    # (humans.start_rule = "speed") drivers restarted on their own, by W99's close-up, one
+    # delay after their own stop, and the line moved at 40 km/h.
     lo, hi = WAVE_UPSTREAM_KMH
     assert lo <= _front_speed_kmh(*w99_platoon) <= hi
 

@@ -47,8 +47,9 @@ class _Params(ctypes.Structure):
     _fields_ = [(n, c_double) for n in (
         "cc0", "cc2", "cc3", "cc4", "cc5", "cc6", "cc7", "cc8", "cc9", "dt_s", "decel_mps2",
         "emergency_mps2", "guard_margin_m", "accel_b1", "accel_m1", "accel_b2", "accel_m2",
-        "free_gap_m", "start_speed_mps")] + [("hist", c_int32), ("anticipate", c_int32),
-                                                ("follow_hold", c_int32)]
+        "free_gap_m", "stand_speed_mps", "start_speed_mps")] + [("hist", c_int32), ("anticipate", c_int32),
+                                                ("follow_hold", c_int32),
+                                                ("start_hold", c_int32)]
 
 
 _LIB: dict[str, ctypes.CDLL] = {}
@@ -85,7 +86,7 @@ def _lib() -> ctypes.CDLL:
     if lib is None:
         lib = ctypes.CDLL(path)
         lib.human_step.restype = ctypes.c_int
-        lib.human_step.argtypes = [POINTER(_Params), c_int32] + [c_void_p] * 17
+        lib.human_step.argtypes = [POINTER(_Params), c_int32] + [c_void_p] * 18
         _LIB[path] = lib
     return lib
 
@@ -112,10 +113,12 @@ class HumanModel:
     accel_b2: float
     accel_m2: float
     free_gap_m: float
+    stand_speed_mps: float
     start_speed_mps: float
     max_delay_steps: int
     anticipate: bool
     following: str = "hold"
+    start_rule: str = "leader"
 
     @classmethod
     def from_workflow(cls, wf) -> "HumanModel":
@@ -124,9 +127,9 @@ class HumanModel:
                    h.cc8_mps2, h.cc9_mps2, wf.road.step_s, v.decel_mps2,
                    v.emergency_decel_mps2, h.guard_margin_m, v.accel_b1, v.accel_m1,
                    v.accel_b2, v.accel_m2, h.free_gap_m,
-                   h.start_speed_mps,
+                   h.stand_speed_mps, h.start_speed_mps,
                    int(round(max(h.reaction_max_s, h.start_reaction_max_s) / wf.road.step_s)),
-                   h.anticipation, h.following)
+                   h.anticipation, h.following, h.start_rule)
 
 
 class HumanDrivers:
@@ -141,8 +144,8 @@ class HumanDrivers:
         self._p = _Params(p.cc0_m, p.cc2_m, p.cc3_s, p.cc4_mps, p.cc5_mps, p.cc6, p.cc7_mps2,
                           p.cc8_mps2, p.cc9_mps2, p.dt_s, p.decel_mps2, p.emergency_mps2,
                           p.guard_margin_m, p.accel_b1, p.accel_m1, p.accel_b2, p.accel_m2,
-                          p.free_gap_m, p.start_speed_mps, self.hist, int(p.anticipate),
-                          int(p.following == "hold"))
+                          p.free_gap_m, p.stand_speed_mps, p.start_speed_mps, self.hist, int(p.anticipate),
+                          int(p.following == "hold"), int(p.start_rule == "leader"))
         self.cc1 = np.ascontiguousarray(np.nan_to_num(cc1_s, nan=0.9), dtype=np.float64)
         self.vdes = np.ascontiguousarray(desired_mps, dtype=np.float64)
         self.delay = np.ascontiguousarray(np.round(np.nan_to_num(reaction_s) / p.dt_s),
@@ -152,16 +155,18 @@ class HumanDrivers:
         self.ring = np.zeros(n * self.hist * 5, np.float64)
         self.count = np.zeros(n, np.int32)
         self.a_old = np.zeros(n, np.float64)
+        self.stand = np.full(n, -1, np.int32)  # -1 moving; >= 0 standing (steps leader gone)
         self._lib = _lib()
         self._state = [a.ctypes.data for a in (self.cc1, self.vdes, self.delay,
                                                self.start_delay, self.ring,
-                                               self.count, self.a_old)]
+                                               self.count, self.a_old, self.stand)]
         self.guard_activations = 0
 
     def reset(self, k: np.ndarray) -> None:
         """Vehicles ``k`` start afresh (taken over this step): no history, no old acceleration."""
         self.count[k] = 0
         self.a_old[k] = 0.0
+        self.stand[k] = -1
 
     def step(self, k: np.ndarray, speed_mps: np.ndarray, gap_m: np.ndarray,
              leader_speed_mps: np.ndarray, leader_accel_mps2: np.ndarray, u_slower: np.ndarray,

@@ -20,10 +20,15 @@ typedef struct {
     double guard_margin_m;  /* bumper-to-bumper gap kept if both brake at emergency_mps2 */
     double accel_b1, accel_m1, accel_b2, accel_m2; /* capability min(b1 + m1 v, b2 + m2 v) */
     double free_gap_m;      /* a leader further than this is no leader (free driving) */
-    double start_speed_mps; /* below this the start-up delay applies */
+    double stand_speed_mps; /* start_hold 1: slower than this a driver stands, and creeps at
+                               most this fast until it starts; 0: below this the start-up
+                               delay replaces the perception delay (the first version) */
+    double start_speed_mps; /* start_hold 1: a leader faster than this has departed */
     int32_t hist;           /* ring buffer length per driver (> largest delay in steps) */
     int32_t anticipate;     /* 1: extrapolate the delayed observation over the delay (HDM) */
     int32_t follow_hold;    /* 1: regime f holds the previous acceleration; 0: +-CC7 only */
+    int32_t start_hold;     /* 1: a standing driver starts its start-up delay after its leader
+                               departs; 0: the start-up delay is a longer perception delay */
 } HumanParams;
 
 enum { OBS = 5 }; /* gap, own speed, leader speed, leader acceleration, own acceleration */
@@ -98,7 +103,7 @@ int human_step(const HumanParams *p, int32_t m, const int64_t *k, const double *
                const double *u_slower, const double *u_free,
                const double *cc1, const double *vdes, const int32_t *delay_steps,
                const int32_t *start_delay_steps,
-               double *ring, int32_t *count, double *a_old,
+               double *ring, int32_t *count, double *a_old, int32_t *stand,
                double *out_acc, int8_t *out_regime, int8_t *out_guard) {
     int guarded = 0;
     const int H = p->hist;
@@ -117,7 +122,8 @@ int human_step(const HumanParams *p, int32_t m, const int64_t *k, const double *
         /* the observation delay_steps ago (the oldest one while the history is shorter) */
         /* a stopped driver reacts to its leader's start later than a moving one reacts
            (start-up delay, "slow-to-start") */
-        int32_t back = v_now[i] < p->start_speed_mps ? start_delay_steps[kk] : delay_steps[kk];
+        int32_t back = (!p->start_hold && v_now[i] < p->stand_speed_mps) ? start_delay_steps[kk]
+                                                                          : delay_steps[kk];
         if (back > c) back = c;
         if (back > H - 1) back = H - 1;
         const double *o = r + (size_t)((c - back) % H) * OBS;
@@ -150,6 +156,26 @@ int human_step(const HumanParams *p, int32_t m, const int64_t *k, const double *
         const double cap = fmin(p->accel_b1 + p->accel_m1 * v, p->accel_b2 + p->accel_m2 * v);
         a = fmin(a, cap);
         a = fmax(a, -p->decel_mps2);
+        if (p->start_hold) {
+            /* Start-up ("slow-to-start"): a driver that has come to a stand stays there until
+               its leader has been moving (faster than start_speed_mps, seen now) for the
+               driver's start-up delay; a leader that stops again restarts the count. So the
+               time between a leader's departure and its follower's is the start-up delay,
+               which sets the speed of a jam's downstream front (docs/calibration.md).
+               stand: -1 moving; >= 0 standing, steps since the leader departed; -2 started,
+               not yet faster than stand_speed_mps (cannot come to a stand again before). */
+            const double v_stand = p->stand_speed_mps;
+            if (stand[kk] == -1 && v < v_stand) stand[kk] = 0;
+            else if (stand[kk] == -2 && v >= v_stand) stand[kk] = -1;
+            if (stand[kk] >= 0) {
+                const int leader_gone = isnan(gap_now[i]) || gap_now[i] >= p->free_gap_m ||
+                                        vl_now[i] >= p->start_speed_mps;
+                stand[kk] = leader_gone ? stand[kk] + 1 : 0;
+                /* until then W99 may only creep it forward, at most at v_stand */
+                if (stand[kk] > start_delay_steps[kk]) stand[kk] = -2;
+                else a = fmin(a, (v_stand - v) / p->dt_s);
+            }
+        }
         /* Two bounds on the current (not the perceived) situation, Gipps-type: the largest
            next speed from which the follower can stop behind a leader that brakes from now.
            1 (alert): the leader brakes at emergency_mps2, the follower at decel_mps2 -- a

@@ -127,3 +127,35 @@ def test_ordinary_following_is_calm_behind_a_calm_leader(reaction):
     mean_abs = float(np.mean(activity))
     assert mean_abs < 0.45, mean_abs
     assert v.min() > 18.0  # nobody was brought near a stop by a +-0.5 m/s leader
+
+
+def test_a_standing_driver_moves_off_its_start_up_delay_after_its_leader_departs():
+    # Slow-to-start (start_rule "leader"): both stand, 6 m apart (beyond SDXo = CC0 + CC2, so
+    # W99 alone would drive off at once: regime w, free acceleration); the leader moves off at
+    # 2 m/s^2 at step 20. Until its leader has been faster than start_speed_mps (1.5) for its
+    # start-up delay (1.2 s = 12 steps) the follower stays below stand_speed_mps (1.0: W99 may
+    # creep it closer); then it drives off. Expected steps computed here.
+    dt = WF.road.step_s
+    d = _drivers(1, reaction=0.8, start=1.2, start_rule="leader", stand_speed_mps=1.0,
+                 start_speed_mps=1.5)
+    v, gap, vl = 0.0, 6.0, 0.0
+    first_gone = None
+    fast = None
+    for step in range(80):
+        if step >= 20:
+            vl_new = vl + 2.0 * dt
+            gap += 0.5 * (vl + vl_new) * dt
+            vl = vl_new
+        if first_gone is None and vl >= 1.5:
+            first_gone = step
+        a, _, _ = d.step(np.arange(1), np.array([v]), np.array([gap]), np.array([vl]),
+                         np.array([2.0 if step >= 20 else 0.0]), np.full(1, 0.5), np.zeros(1))
+        v_new = max(v + a[0] * dt, 0.0)
+        if fast is None and v_new > 1.0 + 1e-9:
+            fast = step
+        gap -= 0.5 * (v + v_new) * dt
+        v = v_new
+        assert gap > 0.0
+    assert first_gone == 20 + int(np.ceil(1.5 / (2.0 * dt) - 1e-9)) - 1
+    # released on the 13th step the leader is gone (count > 12), then < 1 m/s to pass 1 m/s
+    assert first_gone + 12 <= fast <= first_gone + 12 + 6, (fast, first_gone)
