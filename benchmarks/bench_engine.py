@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from pipeline import cluster, store, transport
+from pipeline import catalog, cluster, store, transport
 from pipeline.ledger import ManifestBatch
 from pipeline.traffic.scenario import Scenario
 from pipeline.traffic.stage import fingerprint, partition_entries
@@ -92,7 +92,7 @@ def manifest_cost(out: Path) -> None:
         t0 = time.perf_counter()
         if per_partition:
             for e, s in zip(entries, sums):
-                store.update_manifest(d, e, checksums=s)
+                catalog.update_manifest(d, e, checksums=s)
             writes = n
         else:
             with ManifestBatch(d, 0) as batch:
@@ -101,7 +101,7 @@ def manifest_cost(out: Path) -> None:
             writes = batch.writes
         dt = time.perf_counter() - t0
         how = "one rewrite per partition" if per_partition else "batched (pipeline.ledger)"
-        size = store.manifest_path(d).stat().st_size
+        size = catalog.manifest.path(d).stat().st_size
         print(f"manifest, {n:5d} scenarios ({2 * n} entries), {how:26s}: {dt:7.2f} s, "
               f"{dt / n * 1e3:6.2f} ms per scenario, {writes} rewrites, final "
               f"{size / 1e6:.1f} MB")

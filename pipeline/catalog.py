@@ -25,15 +25,18 @@ Use: ``catalog.trajectories.read_partition(out_dir, scenario_id)``,
 from __future__ import annotations
 
 import enum
+import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import schema, store
-from pipeline.errors import StaleError
+from pipeline.errors import ExitCode, StaleError
 from pipeline.provenance import Fingerprint, code_version, config_keys
 
 
@@ -200,6 +203,17 @@ RECOMPUTE = {
 }
 
 
+#: The folders this program writes datasets into (relative to DIR): the only places where
+#: cleanup looks for a killed run's temporaries.
+DATASET_DIRS = tuple(d.relpath for d in DATASETS.values()
+                     if d.layout in (Layout.PARTITIONED, Layout.ROWS, Layout.FOLDER))
+
+
+def remove_stale_temporaries(out_dir: Path) -> int:
+    """:func:`pipeline.store.remove_stale_temporaries` over this program's dataset folders."""
+    return store.remove_stale_temporaries(out_dir, DATASET_DIRS)
+
+
 def get(name: str) -> Dataset:
     try:
         return DATASETS[name]
@@ -225,10 +239,87 @@ def read_scenarios(out_dir: Path) -> pd.DataFrame | None:
     plots read the per-scenario row first)."""
     path = scenarios.path(out_dir)
     if path.exists():
-        df = store.read_table(path).to_pandas()
+        df = store.read_table(path, out_dir).to_pandas()
     else:
         parts = sorted(scenario_rows.path(out_dir).glob("*.parquet"))
         if not parts:
             return None
-        df = pd.concat([store.read_table(p).to_pandas() for p in parts], ignore_index=True)
+        df = pd.concat([store.read_table(p, out_dir).to_pandas() for p in parts], ignore_index=True)
     return df.drop_duplicates("scenario_id", keep="last").reset_index(drop=True)
+
+
+# ---- the manifest: the folder's record of every dataset's fingerprint and checksum ---------
+
+def read_manifest(root: Path) -> dict:
+    """The folder's manifest, {} if absent. A damaged one is moved to quarantine (the
+    partitions carry their own fingerprints, from which it is rebuilt) and {} returned."""
+    path = manifest.path(root)
+    if not path.exists():
+        return {}
+    try:
+        m = json.loads(path.read_text())
+        _check_manifest_shape(m)
+        return m
+    except (ValueError, UnicodeDecodeError) as e:
+        moved = store.quarantine(path, root)
+        print(f"warning: {path}: not a valid manifest ({e}); moved to {moved}, rebuilt from "
+              f"the partitions' fingerprints", file=sys.stderr)
+        return {}
+
+
+def _check_manifest_shape(m: Any) -> None:
+    """``ValueError`` naming the first part of a manifest that has not our shape (valid JSON of
+    another shape is as unusable as invalid JSON: moved aside and rebuilt)."""
+    if not isinstance(m, dict):
+        raise ValueError("not a JSON object")
+    for key in ("partitions", "checksums", "stages", "config", "versions"):
+        if key in m and not isinstance(m[key], dict):
+            raise ValueError(f"'{key}' is not an object")
+    for rel, fp in m.get("partitions", {}).items():
+        if not isinstance(fp, dict):
+            raise ValueError(f"partitions['{rel}'] is not an object")
+    for rel, digest in m.get("checksums", {}).items():
+        if not isinstance(digest, str):
+            raise ValueError(f"checksums['{rel}'] is not a string")
+
+
+def update_manifest(root: Path, partitions: dict[str, Fingerprint | None] | None = None,
+                    checksums: dict[str, str] | None = None, **fields: Any) -> dict:
+    """Read-modify-write ``manifest.json`` (atomically; the caller holds the folder lock).
+
+    ``partitions`` maps a path under DIR (``trajectories/scenario_id=x``) to its fingerprint
+    (None removes the entry, and its checksum). ``checksums`` maps a file's path under DIR to
+    the SHA-256 of its bytes as written (:func:`pipeline.store.content_digest`), checked by
+    :func:`check_content` before the file is used as an input."""
+    m = read_manifest(root)
+    m.update(fields)
+    parts = m.setdefault("partitions", {})
+    sums = m.setdefault("checksums", {})
+    for rel, fp in (partitions or {}).items():
+        if fp is None:
+            parts.pop(rel, None)
+            for k in [k for k in sums if k.startswith(rel + "/")]:
+                del sums[k]
+        else:
+            parts[rel] = json.loads(fp.to_json())
+    sums.update(checksums or {})
+    # Pretty-printed, for people reading it. The indented encoder is pure Python (0.24 s per
+    # write of a 1.6 MB manifest, one seed of the paper grid); the stages batch their entries
+    # (pipeline.ledger), so the rewrites stay a small, linear cost.
+    store.write_json_atomic(m, manifest.path(root), indent=1)
+    return m
+
+
+def check_content(root: Path, path: Path, recompute: str, recorded: dict | None = None) -> None:
+    """``MissingPartitionError`` (exit STALE) if ``path`` differs from the bytes recorded in the
+    manifest when it was written: edited in place (its fingerprint, kept in the footer by
+    pyarrow, would still match). Files without a recorded digest (another tool's, a rebuilt
+    manifest) are not checked. ``recompute`` says what to run."""
+    m = read_manifest(root) if recorded is None else recorded
+    rel = str(Path(path).relative_to(root))
+    want = m.get("checksums", {}).get(rel)
+    if want is not None and store.content_digest(path) != want:
+        raise store.MissingPartitionError(
+            f"{path}: changed after it was written (its content digest differs from "
+            f"manifest.json's); {recompute} with --rerun-stale to recompute it, or choose a new "
+            f"--out", ExitCode.STALE)

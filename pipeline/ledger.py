@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline import store
+from pipeline import catalog
 from pipeline.provenance import Fingerprint
 
 #: Fewest pending entries that trigger a rewrite (small grids: a handful of writes in all).
@@ -42,7 +42,7 @@ class ManifestBatch:
         self.partitions: dict[str, Fingerprint | None] = {}
         self.checksums: dict[str, str] = {}
         if recorded is None:
-            recorded = len(store.read_manifest(self.out_dir).get("partitions", {}))
+            recorded = len(catalog.read_manifest(self.out_dir).get("partitions", {}))
         self.recorded = recorded
         self.writes = 0  # manifest rewrites made (benchmarks print it)
 
@@ -56,7 +56,7 @@ class ManifestBatch:
     def flush(self) -> None:
         if not (self.partitions or self.checksums):
             return
-        m = store.update_manifest(self.out_dir, self.partitions, checksums=self.checksums)
+        m = catalog.update_manifest(self.out_dir, self.partitions, checksums=self.checksums)
         self.recorded = len(m.get("partitions", {}))
         self.partitions, self.checksums = {}, {}
         self.writes += 1

@@ -9,28 +9,22 @@ Every file is written with Parquet page checksums (CRC32) and read with their ve
 damaged bytes are an error (:class:`pipeline.errors.CorruptPartitionError`), never numbers: the
 damaged file is moved to ``DIR/quarantine/`` (never deleted) and recomputed by the next run.
 Each file carries the :class:`pipeline.provenance.Fingerprint` of what made it in its
-key-value metadata; ``manifest.json`` mirrors them.
+key-value metadata; the folder's manifest (:mod:`pipeline.catalog`, which names every dataset)
+mirrors them.
 
-Layout under an output folder ``DIR``::
-
-    DIR/.lock                                  held (flock) by the run using the folder
-    DIR/manifest.json                          resolved config, versions, fingerprints
-    DIR/trajectories/scenario_id=<id>/part-0.parquet
-    DIR/scenarios/<id>.parquet                 one row per finished scenario
-    DIR/scenarios.parquet                      all finished scenarios (rebuilt at stage end)
-    DIR/energy/scenario_id=<id>/part-0.parquet
-    DIR/fleet.parquet
-    DIR/quarantine/                            damaged files moved aside
+Which file is which dataset (names, folders, schemas) is :mod:`pipeline.catalog`'s; this
+module only knows partition folders (``<dataset>/scenario_id=<id>/part-0.parquet``) and
+``DIR/quarantine/``, where damaged files are moved.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import platform
 import re
 import shutil
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -55,8 +49,6 @@ PART_NAME = "part-0.parquet"
 TMP_SUFFIX = ".pipeline-tmp"
 # Exactly the names tmp_path() makes: a user's ".notes.tmp" or another tool's file never matches.
 _TMP_RE = re.compile(r"^\..+\.[0-9a-f]{32}" + re.escape(TMP_SUFFIX) + "$")
-# This program's dataset folders (relative to DIR); cleanup looks nowhere else.
-DATASET_DIRS = ("trajectories", "energy", "scenarios", "report", "plots")
 QUARANTINE = "quarantine"
 
 
@@ -153,15 +145,16 @@ def link_or_copy(src: Path, dst: Path) -> str:
     return how
 
 
-def remove_stale_temporaries(root: Path) -> int:
+def remove_stale_temporaries(root: Path, dataset_dirs: tuple[str, ...]) -> int:
     """Delete temporaries left by an interrupted run of this program; returns how many.
 
-    Only names made by :func:`tmp_path`, only in ``DIR`` itself and its dataset folders (one
-    partition level deep): a user's files and other tools' temporaries are left alone. Call it
-    with the folder's lock held, so no other run of ours is writing there."""
+    Only names made by :func:`tmp_path`, only in ``DIR`` itself and the dataset folders
+    ``dataset_dirs`` (relative to DIR; the catalog knows them) one partition level deep: a
+    user's files and other tools' temporaries are left alone. Call it with the folder's lock
+    held, so no other run of ours is writing there."""
     root = Path(root)
     dirs = [root]
-    for name in DATASET_DIRS:
+    for name in dataset_dirs:
         d = root / name
         if d.is_dir():
             dirs.append(d)
@@ -193,12 +186,15 @@ def verify_file(path: Path) -> str | None:
 
 
 def quarantine(path: Path, root: Path | None = None) -> Path:
-    """Move a damaged file to ``DIR/quarantine/<its path under DIR>.<time>`` (never delete)."""
+    """Move a damaged file to ``DIR/quarantine/<its path under DIR>.<time>`` (never delete).
+
+    ``root`` is DIR; without it, DIR is the folder above a partition's dataset folder, or the
+    file's own folder (the catalog's readers give it for every other per-scenario file)."""
     path = Path(path)
-    if root is None:  # the output folder: the parent of the dataset folder
+    if root is None:  # a partition's output folder is above its dataset folder
         root = path.parent
-        while root.name and (root.name.startswith("scenario_id=") or root.name in DATASET_DIRS):
-            root = root.parent
+        if root.name.startswith("scenario_id="):
+            root = root.parent.parent
     try:
         rel = path.resolve().relative_to(Path(root).resolve())
     except ValueError:
@@ -215,9 +211,10 @@ def corrupt(path: Path, reason: str, root: Path | None = None) -> CorruptPartiti
     return CorruptPartitionError(path, reason, moved)
 
 
-def read_table(path: Path, **kwargs) -> pa.Table:
-    """``pq.read_table`` with page checksums verified; a damaged file is quarantined and
-    raised as ``CorruptPartitionError`` (a bad filter or column stays a plain error)."""
+def read_table(path: Path, root: Path | None = None, **kwargs) -> pa.Table:
+    """``pq.read_table`` with page checksums verified; a damaged file is quarantined (under
+    ``root``, see :func:`quarantine`) and raised as ``CorruptPartitionError`` (a bad filter or
+    column stays a plain error)."""
     try:
         return pq.read_table(path, page_checksum_verification=True, **kwargs)
     except FileNotFoundError:
@@ -226,10 +223,10 @@ def read_table(path: Path, **kwargs) -> pa.Table:
         reason = verify_file(path)
         if reason is None:
             raise
-        raise corrupt(path, reason) from exc
+        raise corrupt(path, reason, root) from exc
 
 
-def read_fingerprint(path: Path) -> Fingerprint | None:
+def read_fingerprint(path: Path, root: Path | None = None) -> Fingerprint | None:
     """The fingerprint stored in a Parquet file's footer (None: written without one).
 
     A footer that cannot be decoded quarantines the file (``CorruptPartitionError``)."""
@@ -238,14 +235,14 @@ def read_fingerprint(path: Path) -> Fingerprint | None:
     except FileNotFoundError:
         raise
     except Exception as exc:  # noqa: BLE001
-        raise corrupt(path, f"footer: {type(exc).__name__}: {str(exc)[:120]}") from exc
+        raise corrupt(path, f"footer: {type(exc).__name__}: {str(exc)[:120]}", root) from exc
     raw = meta.get(METADATA_KEY)
     if raw is None:
         return None
     try:
         return Fingerprint.from_json(raw)
     except (ValueError, TypeError) as exc:
-        raise corrupt(path, f"unreadable fingerprint: {exc}") from exc
+        raise corrupt(path, f"unreadable fingerprint: {exc}", root) from exc
 
 
 def read_dataset(root: Path, dataset: str, columns: list[str] | None = None,
@@ -300,72 +297,6 @@ def list_partitions(root: Path, dataset: str) -> list[str]:
     )
 
 
-# ---- manifest ----------------------------------------------------------------------------
-
-def manifest_path(root: Path) -> Path:
-    return Path(root) / "manifest.json"
-
-
-def read_manifest(root: Path) -> dict:
-    """The folder's manifest, {} if absent. A damaged one is moved to quarantine (the
-    partitions carry their own fingerprints, from which it is rebuilt) and {} returned."""
-    path = manifest_path(root)
-    if not path.exists():
-        return {}
-    try:
-        m = json.loads(path.read_text())
-        _check_manifest_shape(m)
-        return m
-    except (ValueError, UnicodeDecodeError) as e:
-        moved = quarantine(path, root)
-        print(f"warning: {path}: not a valid manifest ({e}); moved to {moved}, rebuilt from "
-              f"the partitions' fingerprints", file=sys.stderr)
-        return {}
-
-
-def _check_manifest_shape(m: Any) -> None:
-    """``ValueError`` naming the first part of a manifest that has not our shape (valid JSON of
-    another shape is as unusable as invalid JSON: moved aside and rebuilt)."""
-    if not isinstance(m, dict):
-        raise ValueError("not a JSON object")
-    for key in ("partitions", "checksums", "stages", "config", "versions"):
-        if key in m and not isinstance(m[key], dict):
-            raise ValueError(f"'{key}' is not an object")
-    for rel, fp in m.get("partitions", {}).items():
-        if not isinstance(fp, dict):
-            raise ValueError(f"partitions['{rel}'] is not an object")
-    for rel, digest in m.get("checksums", {}).items():
-        if not isinstance(digest, str):
-            raise ValueError(f"checksums['{rel}'] is not a string")
-
-
-def update_manifest(root: Path, partitions: dict[str, Fingerprint | None] | None = None,
-                    checksums: dict[str, str] | None = None, **fields: Any) -> dict:
-    """Read-modify-write ``manifest.json`` (atomically; the caller holds the folder lock).
-
-    ``partitions`` maps a path under DIR (``trajectories/scenario_id=x``) to its fingerprint
-    (None removes the entry, and its checksum). ``checksums`` maps a file's path under DIR to
-    the SHA-256 of its bytes as written (:func:`content_digest`), checked by
-    :func:`check_content` before the file is used as an input."""
-    m = read_manifest(root)
-    m.update(fields)
-    parts = m.setdefault("partitions", {})
-    sums = m.setdefault("checksums", {})
-    for rel, fp in (partitions or {}).items():
-        if fp is None:
-            parts.pop(rel, None)
-            for k in [k for k in sums if k.startswith(rel + "/")]:
-                del sums[k]
-        else:
-            parts[rel] = json.loads(fp.to_json())
-    sums.update(checksums or {})
-    # Pretty-printed, for people reading it. The indented encoder is pure Python (0.24 s per
-    # write of a 1.6 MB manifest, one seed of the paper grid); the stages batch their entries
-    # (pipeline.ledger), so the rewrites stay a small, linear cost.
-    write_json_atomic(m, manifest_path(root), indent=1)
-    return m
-
-
 class MissingPartitionError(PipelineError):
     """An input partition the folder says exists is missing, quarantined or changed after it
     was written; the message names the stage that recomputes it. ``args``: (message, code)."""
@@ -387,21 +318,6 @@ def partition_checksum(root: Path, dataset: str, scenario_id: str) -> dict[str, 
     """``{path under DIR: content digest}`` of a partition file just written (for the manifest)."""
     path = partition_path(root, dataset, scenario_id)
     return {str(path.relative_to(root)): content_digest(path)}
-
-
-def check_content(root: Path, path: Path, recompute: str, manifest: dict | None = None) -> None:
-    """``MissingPartitionError`` (exit STALE) if ``path`` differs from the bytes recorded in the
-    manifest when it was written: edited in place (its fingerprint, kept in the footer by
-    pyarrow, would still match). Files without a recorded digest (another tool's, a rebuilt
-    manifest) are not checked. ``recompute`` says what to run."""
-    m = read_manifest(root) if manifest is None else manifest
-    rel = str(Path(path).relative_to(root))
-    want = m.get("checksums", {}).get(rel)
-    if want is not None and content_digest(path) != want:
-        raise MissingPartitionError(
-            f"{path}: changed after it was written (its content digest differs from "
-            f"manifest.json's); {recompute} with --rerun-stale to recompute it, or choose a new "
-            f"--out", ExitCode.STALE)
 
 
 def quarantined(root: Path, rel: str) -> list[Path]:

@@ -139,27 +139,29 @@ def _copy_accepted(wf: Workflow, search_dir: Path, out_dir: Path, trial: Trial,
     # Every study run replays the search and lands here again: what is already there with
     # this fingerprint (same settings, code and tuned speed; runs are deterministic) is kept.
     sums = {}
-    if not _has_fingerprint(dst, fp):
+    if not _has_fingerprint(dst, fp, out_dir):
         src = catalog.trajectories.partition_path(search_dir, trial.scenario_id)
         if store.read_fingerprint(src) != fp:  # cannot happen unless edited under the run
             raise StaleError(f"{src}: its fingerprint is not that of the accepted trial; rerun "
                              f"the study with --rerun-stale")
         store.link_or_copy(src, dst)
         sums.update(store.partition_checksum(out_dir, catalog.trajectories.relpath, grid_id))
-    if not _has_fingerprint(dst_row, fp):
-        row = store.read_table(catalog.scenario_rows.path(search_dir, trial.scenario_id))
+    if not _has_fingerprint(dst_row, fp, out_dir):
+        row = store.read_table(catalog.scenario_rows.path(search_dir, trial.scenario_id),
+                               search_dir)
         row = row.set_column(0, "scenario_id", pa.array([grid_id]))
         store.write_table_atomic(row, dst_row, fp)
         sums[str(dst_row.relative_to(out_dir))] = store.content_digest(dst_row)
     batch.add(traffic_stage.partition_entries(grid_id, fp), sums)
 
 
-def _has_fingerprint(path: Path, fp) -> bool:
-    """Whether ``path`` exists with fingerprint ``fp`` (a damaged footer quarantines it: False)."""
+def _has_fingerprint(path: Path, fp, out_dir: Path) -> bool:
+    """Whether ``path`` exists with fingerprint ``fp`` (a damaged footer quarantines it under
+    ``out_dir``: False)."""
     if not path.exists():
         return False
     try:
-        return store.read_fingerprint(path) == fp
+        return store.read_fingerprint(path, out_dir) == fp
     except CorruptPartitionError:
         return False
 
@@ -331,5 +333,5 @@ def record_report(out_dir: Path) -> None:
         if path.exists():
             fp = store.read_fingerprint(path)
             inputs[name] = fp.digest if fp is not None else "none"
-    store.update_manifest(out_dir, {catalog.report.relpath: Fingerprint(
+    catalog.update_manifest(out_dir, {catalog.report.relpath: Fingerprint(
         "report", code=code_version("report"), inputs=inputs)})

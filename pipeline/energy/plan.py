@@ -112,7 +112,7 @@ def plan_powertrains(wf, powertrains: list[str], fmu_paths: dict[str, Path] | No
 
 def _rules_by_scenario(wf, out_dir: Path, scenario_ids: list[str]) -> dict[str, CycleRules]:
     info = read_scenarios(out_dir)
-    external = set(store.read_manifest(out_dir).get(MANIFEST_KEY, []))
+    external = set(catalog.read_manifest(out_dir).get(MANIFEST_KEY, []))
     rules = {}
     unknown = []
     for sid in scenario_ids:
@@ -165,9 +165,9 @@ def _fmu_hashes(fmu_pairs) -> dict[str, str]:
 def fingerprint(wf, rules: CycleRules, traj_digest: str, fmus: dict[str, str],
                 runner: str) -> Fingerprint:
     """What determines one scenario's energy partition."""
-    return Fingerprint("energy", config={**config_keys(wf, "energy"), "runner": runner},
+    return Fingerprint(catalog.energy.name, config={**config_keys(wf, "energy"), "runner": runner},
                        scenario=dataclasses.asdict(rules), code=code_version("energy"),
-                       fmus=fmus, inputs={"trajectories": traj_digest})
+                       fmus=fmus, inputs={catalog.trajectories.name: traj_digest})
 
 
 def _input_digest(out_dir: Path, sid: str, shared: Fingerprint,
@@ -253,7 +253,7 @@ def check_inputs(out_dir: Path, present: list[str]) -> None:
     """Every trajectory partition the folder records (manifest entries, scenario rows) must be
     there, whole and unchanged, before any scenario counts as done: a quarantined or deleted
     partition is named with the stage that recomputes it (CORRUPT / STALE), never skipped."""
-    m = store.read_manifest(out_dir)
+    m = catalog.read_manifest(out_dir)
     recorded = {k.split("=", 1)[1] for k in m.get("partitions", {})
                 if k.startswith("trajectories/scenario_id=")}
     recorded |= {p.stem for p in catalog.scenario_rows.path(out_dir).glob("*.parquet")}
@@ -278,7 +278,7 @@ def check_inputs(out_dir: Path, present: list[str]) -> None:
         except CorruptPartitionError:
             continue  # named, with its quarantine, by plan()
         try:
-            store.check_content(out_dir, path, RECOMPUTE_HINT, m)
+            catalog.check_content(out_dir, path, RECOMPUTE_HINT, m)
         except store.MissingPartitionError:
             why = store.verify_file(path)
             if why is None:

@@ -343,7 +343,7 @@ def write_traces(traces: list[Trace], path: str | Path, out_dir: Path) -> None:
     """The write half of :func:`import_traces` (traces read and checked before the output
     folder is touched, so a bad file leaves nothing behind)."""
     out_dir = Path(out_dir)
-    known = set(store.read_manifest(out_dir).get(MANIFEST_KEY, []))
+    known = set(catalog.read_manifest(out_dir).get(MANIFEST_KEY, []))
     by_sid: dict[str, list[Trace]] = {}
     for tr in traces:
         by_sid.setdefault(tr.scenario_id, []).append(tr)
@@ -353,7 +353,7 @@ def write_traces(traces: list[Trace], path: str | Path, out_dir: Path) -> None:
                              f"output; choose another --out")
     for sid, group in sorted(by_sid.items()):
         catalog.trajectories.write_partition(out_dir, sid, _trajectory_table(group))
-    store.update_manifest(out_dir, **{MANIFEST_KEY: sorted(known | set(by_sid))})
+    catalog.update_manifest(out_dir, **{MANIFEST_KEY: sorted(known | set(by_sid))})
 
 
 def link_dataset(src: Path, out_dir: Path) -> int:

@@ -112,14 +112,14 @@ def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, re
     scenario_ids = catalog.trajectories.list_partitions(out_dir)
     check_inputs(out_dir, scenario_ids)
     if not scenario_ids:
-        raise FileNotFoundError(f"{out_dir / 'trajectories'}: no trajectory partitions "
+        raise FileNotFoundError(f"{catalog.trajectories.path(out_dir)}: no trajectory partitions "
                                 f"(run the traffic stage first)")
     powertrains = list(wf.energy.powertrains)
     fmu_pairs, generic, declared = plan_powertrains(wf, powertrains, fmu_paths)
     todo, want, rules, upstream = plan(wf, out_dir, scenario_ids, fmu_pairs, runner,
                                        rerun_stale)
-    store.remove_stale_temporaries(out_dir)
-    m = store.read_manifest(out_dir)
+    catalog.remove_stale_temporaries(out_dir)
+    m = catalog.read_manifest(out_dir)
     entries: dict[str, Fingerprint | None] = {
         k: None for k in m.get("partitions", {}) if k.startswith("energy/")}
     for sid in set(scenario_ids) - set(todo):
@@ -128,7 +128,7 @@ def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, re
         entries[f"trajectories/scenario_id={sid}"] = fp
     stages = {**m.get("stages", {}), "energy": time.strftime("%Y-%m-%dT%H:%M:%S")}
     # The config of this run: its traffic keys agree with every trajectory's (checked above).
-    store.update_manifest(out_dir, entries, stages=stages, config=wf.to_dict(),
+    catalog.update_manifest(out_dir, entries, stages=stages, config=wf.to_dict(),
                           workflow_file=wf.source, versions=store.versions())
     skipped = len(scenario_ids) - len(todo)
     if progress and skipped:
@@ -139,10 +139,10 @@ def _run_energy(wf, out_dir, scheduler, workers, progress, fmu_paths, runner, re
                    scheduler, workers, progress, want, generic, declared,
                    wf.energy.model_timeout_s)
     energy_fps = {s: want[s] for s in scenario_ids}
-    fleet_fp = Fingerprint("fleet", code=code_version("fleet"),
+    fleet_fp = Fingerprint(catalog.fleet.name, code=code_version("fleet"),
                            inputs={s: fp.digest for s, fp in sorted(energy_fps.items())})
     fleet = write_fleet(out_dir, fingerprint=fleet_fp)
-    store.update_manifest(out_dir, {catalog.fleet.relpath: fleet_fp})
+    catalog.update_manifest(out_dir, {catalog.fleet.relpath: fleet_fp})
     if progress and not fleet.empty:
         # Excluded and failed vehicles are counted per scenario in fleet.parquet; say it here
         # too, failures per powertrain and reason.

@@ -107,7 +107,7 @@ def export_fcd(out_dir: Path, scenario_id: str, dest: Path | None = None) -> Pat
     if scenario_id not in known:
         raise InputError(f"{out_dir}: no scenario '{scenario_id}'; known: "
                          f"{', '.join(known) or 'none (run the traffic stage first)'}")
-    road = store.read_manifest(out_dir).get("config", {}).get("road", {})
+    road = catalog.read_manifest(out_dir).get("config", {}).get("road", {})
     traj = catalog.trajectories.read_partition(
         out_dir, scenario_id, columns=["vehicle_id", "time_s", "position_m", "speed_mps",
                                        "accel_mps2", "controller", "edge_id", "lane_index"])

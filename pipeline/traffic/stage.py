@@ -132,7 +132,7 @@ def plan(wf: Workflow, out_dir: Path, grid: list[Scenario],
     shared = catalog.trajectories_shared(wf)
     # stale entries: (id, stored fp, expected fp, the scenario to rerun)
     todo, done, stale, stored = [], {}, [], {}
-    manifest = store.read_manifest(out_dir)
+    manifest = catalog.read_manifest(out_dir)
     for sid in sorted(ids | set(by_id)):
         found, fps = _stored(out_dir, sid) if sid in ids else (False, [])
         if found and fps and all(f is not None and f == fps[0] for f in fps) \
@@ -201,7 +201,7 @@ def write_manifest(wf: Workflow, out_dir: Path, stage: str,
     disk now), so entries of quarantined or vanished files do not linger. Scenarios of
     ``adopt`` whose digests the manifest lacks (written just before a crash, see
     :mod:`pipeline.ledger`) get them now."""
-    m = store.read_manifest(out_dir)
+    m = catalog.read_manifest(out_dir)
     sums = m.get("checksums", {})
     fresh = {}
     for sid in adopt or {}:
@@ -214,7 +214,7 @@ def write_manifest(wf: Workflow, out_dir: Path, stage: str,
                 and k not in partitions}
         partitions = {**gone, **partitions}
     stages = {**m.get("stages", {}), stage: time.strftime("%Y-%m-%dT%H:%M:%S")}
-    store.update_manifest(out_dir, partitions, checksums=fresh, config=wf.to_dict(),
+    catalog.update_manifest(out_dir, partitions, checksums=fresh, config=wf.to_dict(),
                           workflow_file=wf.source, mpc_settings=resolved_mpc_settings(wf),
                           versions={**store.versions(), "git": git_describe()},
                           seeds=wf.study.seeds, stages=stages)
@@ -266,10 +266,11 @@ def partition_entries(sid: str, fp: Fingerprint) -> dict[str, Fingerprint]:
 def collect_scenarios(out_dir: Path) -> pd.DataFrame:
     """Concatenate the per-scenario rows into ``scenarios.parquet`` and return them."""
     files = sorted(catalog.scenario_rows.path(out_dir).glob("*.parquet"))
-    tables = [store.read_table(f, schema=SCENARIO) for f in files]
+    tables = [store.read_table(f, out_dir, schema=SCENARIO) for f in files]
     table = pa.concat_tables(tables) if tables else SCENARIO.empty_table()
     table = table.replace_schema_metadata(None)
-    inputs = {f.stem: (fp.digest if (fp := store.read_fingerprint(f)) else "none") for f in files}
+    inputs = {f.stem: (fp.digest if (fp := store.read_fingerprint(f, out_dir)) else "none")
+              for f in files}
     catalog.scenarios.write_table(out_dir, table,
                                   Fingerprint(catalog.scenarios.name, inputs=inputs))
     return table.to_pandas()
@@ -356,7 +357,7 @@ def _run_on(client, wf, out_dir: Path, todo: list[Scenario], n_skip: int, n_all:
 def _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_stale):
     grid = scenarios if scenarios is not None else scenarios_of(wf)
     todo, stored = plan(wf, out_dir, grid, rerun_stale)  # before anything is written
-    store.remove_stale_temporaries(out_dir)
+    catalog.remove_stale_temporaries(out_dir)
     entries: dict[str, Fingerprint] = {}
     for sid, fp in stored.items():
         entries.update(partition_entries(sid, fp))

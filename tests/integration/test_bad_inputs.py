@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline import schema as schema_mod
-from pipeline import store
+from pipeline import catalog, store
 from pipeline.cli import main
 from pipeline.energy.status import parse_status, row_texts
 from pipeline.errors import ExitCode
@@ -581,7 +581,7 @@ def test_a_scenario_with_collisions_gives_rows_failed(run_dir, capsys):
     store.write_table_atomic(row.set_column(i, "collisions", pa.array([2], pa.int64()))
                              .replace_schema_metadata(None), row_path, fp)
     # as the stage records what it wrote (else this is an in-place edit, refused as such)
-    store.update_manifest(run_dir, checksums={f"scenarios/{SID}.parquet":
+    catalog.update_manifest(run_dir, checksums={f"scenarios/{SID}.parquet":
                                               store.content_digest(row_path)})
     code, err = run_cli(["run", "traffic", "-w", SMOKE, *BASE, "--out", str(run_dir), "-q"],
                         capsys)

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from pipeline import ledger, store
+from pipeline import catalog, ledger
 from pipeline.provenance import Fingerprint
 
 
@@ -16,8 +16,8 @@ def _fp(k: int) -> Fingerprint:
 
 def test_rewrites_grow_logarithmically_and_everything_is_recorded(tmp_path, monkeypatch):
     calls = []
-    real = store.update_manifest
-    monkeypatch.setattr(store, "update_manifest",
+    real = catalog.update_manifest
+    monkeypatch.setattr(catalog, "update_manifest",
                         lambda *a, **k: calls.append(len(a[1] or {})) or real(*a, **k))
     n = 2000
     with ledger.ManifestBatch(tmp_path, 0) as batch:
@@ -31,7 +31,7 @@ def test_rewrites_grow_logarithmically_and_everything_is_recorded(tmp_path, monk
     bound = 16 + math.log(n / 16) / math.log(1.25) + 2  # MIN_BATCH 16, a quarter: the docs
     assert len(calls) <= bound, calls
     assert sum(calls) == n
-    m = store.read_manifest(tmp_path)
+    m = catalog.read_manifest(tmp_path)
     assert len(m["partitions"]) == n and len(m["checksums"]) == n
 
 
@@ -40,6 +40,6 @@ def test_pending_entries_are_written_when_the_stage_fails(tmp_path):
         with ledger.ManifestBatch(tmp_path, 0) as batch:
             batch.add({"energy/scenario_id=a": _fp(1)})
             raise RuntimeError("a task failed")
-    assert list(store.read_manifest(tmp_path)["partitions"]) == ["energy/scenario_id=a"]
-    text = store.manifest_path(tmp_path).read_text()
+    assert list(catalog.read_manifest(tmp_path)["partitions"]) == ["energy/scenario_id=a"]
+    text = catalog.manifest.path(tmp_path).read_text()
     assert "\n " in text  # pretty-printed, for people reading it

@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from pipeline import store
+from pipeline import catalog, store
 from pipeline.workflow import load_workflow
 from pipeline.errors import CorruptPartitionError, InputError, LockedError
 from pipeline.provenance import Fingerprint, config_keys, describe_change
@@ -65,7 +65,7 @@ def test_cleanup_matches_only_our_names(tmp_path):
     for p in keep:
         p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text("x")
-    assert store.remove_stale_temporaries(tmp_path) == 1
+    assert catalog.remove_stale_temporaries(tmp_path) == 1
     assert not ours.exists() and all(p.exists() for p in keep)
 
 
