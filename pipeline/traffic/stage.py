@@ -31,7 +31,7 @@ from pipeline.ledger import ManifestBatch
 from pipeline.schema import SCENARIO
 from pipeline.traffic import cost
 from pipeline.traffic.scenario import Scenario, scenarios_of
-from pipeline.traffic.task import (ScenarioFiles, failure, produce, road_files,  # noqa: F401
+from pipeline.traffic.task import (ScenarioFiles, failure, produce, shipped_files,  # noqa: F401
                                    scenario_task, vehicles_table)
 from pipeline.transport import on_cluster, write_encoded
 
@@ -307,9 +307,10 @@ def _run_on(client, wf, out_dir: Path, todo: list[Scenario], n_skip: int, n_all:
     from distributed import wait
 
     token = store.lock_token(out_dir)
-    files = road_files(wf)  # a user's network, by value: workers need not see it
+    # A user's network and controller file, by value: workers need not see the driver's disk.
+    files = shipped_files(wf)
     if files and not cluster.is_local(client):
-        files = on_cluster(client, files, f"traffic-{token[:8]}-road-files")
+        files = on_cluster(client, files, f"traffic-{token[:8]}-input-files")
     workers = min(len(todo), cluster.n_workers(client))
     expected = {sc.scenario_id: cost.expected_wall_s(wf, sc) for sc in todo}
     sims = watch.SimTimes(client, watch.topic(token)) if progress else None

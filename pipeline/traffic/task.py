@@ -17,8 +17,9 @@ that matters. The process:
 * answers through a job file, as a pickle (the files, or the error as one line, an exit code
   and a traceback), never as a traceback on stderr.
 
-A user's network and route files travel with the task (``road_files``) and are written into
-the scratch folder, so the worker needs them no more than the output folder.
+A user's network and route files and a declared controller's ``.py`` file travel with the
+task (``shipped_files``) and are written into the scratch folder, so the worker needs them no
+more than the output folder.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import pyarrow as pa
 
 from pipeline import cluster, progress as watch
 from pipeline.config import Workflow
-from pipeline.errors import ExitCode, PipelineError
+from pipeline.errors import ExitCode, InputError, PipelineError
 from pipeline.provenance import Fingerprint
 from pipeline.schema import SCENARIO, VEHICLES
 from pipeline.traffic import metrics
@@ -87,22 +88,41 @@ def produce(wf: Workflow, sc: Scenario, fp: Fingerprint, progress=None) -> Scena
                          row_file, {k: row[k] for k in SCENARIO.names})
 
 
-def road_files(wf: Workflow) -> tuple[ShippedFile, ...]:
-    """A user's network and route files, by value (none for the generated road)."""
-    if not wf.road.network:
-        return ()
-    return tuple(ShippedFile.read(p) for p in (wf.road.network, *wf.road.routes))
+def shipped_files(wf: Workflow) -> tuple[ShippedFile, ...]:
+    """The files of the driver's disk a scenario needs, by value: a user's network and route
+    files (none for the generated road) and the ``.py`` file of each declared controller the
+    grid runs (``"file.py:Class"``; a ``"module:Class"`` must be installed on the workers).
+
+    A controller file edited since the workflow was loaded is refused: its source hash is in
+    the fingerprint the results will carry."""
+    paths = [wf.road.network, *wf.road.routes] if wf.road.network else []
+    files = [ShippedFile.read(p) for p in paths]
+    for name in wf.study.cav_controllers:
+        spec = wf.controllers.get(name)
+        if spec is None or not spec.file:
+            continue
+        f = ShippedFile.read(spec.file)
+        if f.sha256 != spec.source_sha256:
+            raise InputError(f"{spec.file}: [controllers.{name}] changed since the workflow "
+                             f"was loaded; run the command again")
+        files.append(f)
+    return tuple(files)
 
 
 def _localise(wf: Workflow, files: tuple[ShippedFile, ...], root: Path) -> Workflow:
-    """``wf`` with its road files replaced by copies under ``root`` (same bytes, so the same
-    digest ``road.files_sha256``, which the fingerprint holds)."""
+    """``wf`` with its road and controller files replaced by copies under ``root`` (same
+    bytes, so the same digests ``road.files_sha256`` and ``source_sha256``, which the
+    fingerprint holds)."""
     if not files:
         return wf
     where = {f.path: str(f.materialise(root)) for f in files}
-    road = dataclasses.replace(wf.road, network=where[wf.road.network],
-                               routes=[where[r] for r in wf.road.routes])
-    return dataclasses.replace(wf, road=road)
+    if wf.road.network:
+        road = dataclasses.replace(wf.road, network=where[wf.road.network],
+                                   routes=[where[r] for r in wf.road.routes])
+        wf = dataclasses.replace(wf, road=road)
+    controllers = {k: dataclasses.replace(s, file=where[s.file]) if s.file in where else s
+                   for k, s in wf.controllers.items()}
+    return dataclasses.replace(wf, controllers=controllers)
 
 
 def _produce_here(wf: Workflow, sc: Scenario, fp: Fingerprint,
@@ -111,7 +131,7 @@ def _produce_here(wf: Workflow, sc: Scenario, fp: Fingerprint,
     simulated time goes to a file there (relayed to the driver by the task)."""
     scratch = Path(tempfile.gettempdir())  # the job's folder (its TMPDIR)
     hook = watch.sim_time_writer(scratch / watch.SIM_FILE)
-    return produce(_localise(wf, files, scratch / "road"), sc, fp, hook)
+    return produce(_localise(wf, files, scratch / "inputs"), sc, fp, hook)
 
 
 def failure(sc: Scenario, exc: BaseException, where: Path | str | None = None) -> tuple[str, int]:

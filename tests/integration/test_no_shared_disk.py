@@ -185,3 +185,21 @@ def test_workers_leave_nothing_behind(blind):
     while ours() and time.time() < deadline:
         time.sleep(0.2)
     assert ours() == []
+
+
+def test_a_declared_controller_file_travels_to_blind_workers(blind):
+    """A ``[controllers.<name>]`` class in a ``.py`` file next to the workflow, which the
+    workers cannot see: the file goes with the task, and the run equals a local one."""
+    from tests.integration.test_controller_plugin import _workflow
+
+    c, hidden = blind
+    (hidden / "own-controller").mkdir()
+    wf = _workflow(hidden / "own-controller")
+    remote, local = hidden / "own-controller" / "remote", hidden / "own-controller" / "local"
+    r = _run(["run", "traffic", "-w", str(wf), "--scheduler", c.address, "--out", str(remote),
+              "-q"])
+    assert r.returncode == 0, r.stderr
+    l_ = _run(["run", "traffic", "-w", str(wf), "--workers", "1", "--out", str(local), "-q"])
+    assert l_.returncode == 0, l_.stderr
+    a, b = _digests(remote, "trajectories"), _digests(local, "trajectories")
+    assert a and a == b
