@@ -63,18 +63,43 @@ def draw_time_space(ax, out_dir: Path, scenario_id: str, max_window_s: float | N
     if max_window_s:
         t1 = min(t1, t0 + max_window_s)
     traj = catalog.trajectories.read_partition(out_dir, scenario_id,
-                                columns=["time_s", "position_m"])
+                                columns=["time_s", "position_m", "speed_mps"])
     t_e, x_e, rho = metrics.cell_density(traj, length_m, cell_m, cell_s, t0, t1)
-    if relative:
-        t_e = t_e - t0
-    im = ax.pcolormesh(t_e, x_e / 1000.0, rho.T, cmap="viridis_r", vmin=0,
+    shift = t0 if relative else 0.0
+    im = ax.pcolormesh(t_e - shift, x_e / 1000.0, rho.T, cmap="viridis_r", vmin=0,
                        vmax=max(60.0, float(np.nanpercentile(rho, 99.5))), shading="flat")
     for x in (boundary_m, length_m - boundary_m):
         ax.axhline(x / 1000.0, color="w", lw=0.8, ls="--")
+    draw_waves(ax, traj, boundary_m, length_m - boundary_m, t0, t1, shift)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position (km)")
     ax.set_title(scenario_id)
     return im
+
+
+def draw_waves(ax, traj: pd.DataFrame, x_in_m: float, x_out_m: float, t0_s: float,
+               t1_s: float, shift_s: float = 0.0) -> int:
+    """Outline each stop-and-go wave the scenario table counts (``metrics.wave_regions``: the
+    same cells, the same rule) and label it with its upstream speed; returns how many."""
+    t_e, x_e, _ = metrics.speed_cells(traj, x_in_m, x_out_m, t0_s, t1_s)
+    waves = metrics.wave_regions(traj, x_in_m, x_out_m, t0_s, t1_s)
+    tc = 0.5 * (t_e[:-1] + t_e[1:]) - shift_s
+    xc = 0.5 * (x_e[:-1] + x_e[1:]) / 1000.0
+    for k, w in enumerate(waves):
+        mask = np.zeros((len(tc), len(xc)))
+        it, ix = np.array(w.cells).T
+        mask[it, ix] = 1.0
+        # pad so a wave touching the window's edge is still a closed outline
+        pad = np.pad(mask, 1)
+        ax.contour(np.r_[tc[0] - 1, tc, tc[-1] + 1], np.r_[xc[0] - 1, xc, xc[-1] + 1],
+                   pad.T, levels=[0.5], colors="tab:red", linewidths=1.0)
+        ax.annotate(f"{w.upstream_speed_kmh:.0f} km/h", (w.t_start_s - shift_s,
+                    w.x_end_m / 1000.0), fontsize=7, color="tab:red", va="bottom")
+    if waves:
+        ax.plot([], [], color="tab:red", lw=1.0,
+                label=f"{len(waves)} stop-and-go wave{'s' if len(waves) > 1 else ''}")
+        ax.legend(loc="upper right", fontsize=7)
+    return len(waves)
 
 
 def time_space_figure(out_dir: Path, scenario_id: str, path: Path,

@@ -107,7 +107,13 @@ def fig7_time_space(doc, d: StudyData, ctrl: str) -> None:
                f"{d.road.get('cell_time_s', 0):g} s cells) over position and time since each "
                f"run's measured window began (one axis and colour scale for all panels), at "
                f"{d.top_flow:g} veh/h, lowest seed; dark bands sloping down are stop-and-go "
-               "waves travelling upstream; dashed lines bound the control volume.")
+               "waves travelling upstream. Red outlines: the waves found by the rule of the "
+               f"scenario table's `waves` column (a connected region of "
+               f"{metrics.WAVE_CELL_M:g} m x {metrics.WAVE_CELL_S:g} s cells with mean speed "
+               f"below {metrics.WAVE_SPEED_MPS:g} m/s spanning at least "
+               f"{metrics.WAVE_MIN_SPAN_M:g} m and moving upstream at "
+               f"{metrics.WAVE_UPSTREAM_KMH[0]:g}-{metrics.WAVE_UPSTREAM_KMH[1]:g} km/h), "
+               "labelled with their speed; dashed lines bound the control volume.")
 
 
 def fig8_speeds(doc, d: StudyData, ctrl: str) -> None:
