@@ -31,7 +31,7 @@ from pipeline.ledger import ManifestBatch
 from pipeline.schema import SCENARIO
 from pipeline.traffic import cost
 from pipeline.traffic.scenario import Scenario, scenarios_of
-from pipeline.traffic.task import (ScenarioFiles, failure, produce, road_files,  # noqa: F401
+from pipeline.traffic.task import (ScenarioFiles, failure, produce, shipped_files,  # noqa: F401
                                    scenario_task, vehicles_table)
 from pipeline.transport import on_cluster, write_encoded
 
@@ -132,7 +132,7 @@ def plan(wf: Workflow, out_dir: Path, grid: list[Scenario],
     shared = catalog.trajectories_shared(wf)
     # stale entries: (id, stored fp, expected fp, the scenario to rerun)
     todo, done, stale, stored = [], {}, [], {}
-    manifest = store.read_manifest(out_dir)
+    manifest = catalog.read_manifest(out_dir)
     for sid in sorted(ids | set(by_id)):
         found, fps = _stored(out_dir, sid) if sid in ids else (False, [])
         if found and fps and all(f is not None and f == fps[0] for f in fps) \
@@ -201,7 +201,7 @@ def write_manifest(wf: Workflow, out_dir: Path, stage: str,
     disk now), so entries of quarantined or vanished files do not linger. Scenarios of
     ``adopt`` whose digests the manifest lacks (written just before a crash, see
     :mod:`pipeline.ledger`) get them now."""
-    m = store.read_manifest(out_dir)
+    m = catalog.read_manifest(out_dir)
     sums = m.get("checksums", {})
     fresh = {}
     for sid in adopt or {}:
@@ -214,7 +214,7 @@ def write_manifest(wf: Workflow, out_dir: Path, stage: str,
                 and k not in partitions}
         partitions = {**gone, **partitions}
     stages = {**m.get("stages", {}), stage: time.strftime("%Y-%m-%dT%H:%M:%S")}
-    store.update_manifest(out_dir, partitions, checksums=fresh, config=wf.to_dict(),
+    catalog.update_manifest(out_dir, partitions, checksums=fresh, config=wf.to_dict(),
                           workflow_file=wf.source, mpc_settings=resolved_mpc_settings(wf),
                           versions={**store.versions(), "git": git_describe()},
                           seeds=wf.study.seeds, stages=stages)
@@ -266,10 +266,11 @@ def partition_entries(sid: str, fp: Fingerprint) -> dict[str, Fingerprint]:
 def collect_scenarios(out_dir: Path) -> pd.DataFrame:
     """Concatenate the per-scenario rows into ``scenarios.parquet`` and return them."""
     files = sorted(catalog.scenario_rows.path(out_dir).glob("*.parquet"))
-    tables = [store.read_table(f, schema=SCENARIO) for f in files]
+    tables = [store.read_table(f, out_dir, schema=SCENARIO) for f in files]
     table = pa.concat_tables(tables) if tables else SCENARIO.empty_table()
     table = table.replace_schema_metadata(None)
-    inputs = {f.stem: (fp.digest if (fp := store.read_fingerprint(f)) else "none") for f in files}
+    inputs = {f.stem: (fp.digest if (fp := store.read_fingerprint(f, out_dir)) else "none")
+              for f in files}
     catalog.scenarios.write_table(out_dir, table,
                                   Fingerprint(catalog.scenarios.name, inputs=inputs))
     return table.to_pandas()
@@ -306,9 +307,10 @@ def _run_on(client, wf, out_dir: Path, todo: list[Scenario], n_skip: int, n_all:
     from distributed import wait
 
     token = store.lock_token(out_dir)
-    files = road_files(wf)  # a user's network, by value: workers need not see it
+    # A user's network and controller file, by value: workers need not see the driver's disk.
+    files = shipped_files(wf)
     if files and not cluster.is_local(client):
-        files = on_cluster(client, files, f"traffic-{token[:8]}-road-files")
+        files = on_cluster(client, files, f"traffic-{token[:8]}-input-files")
     workers = min(len(todo), cluster.n_workers(client))
     expected = {sc.scenario_id: cost.expected_wall_s(wf, sc) for sc in todo}
     sims = watch.SimTimes(client, watch.topic(token)) if progress else None
@@ -356,7 +358,7 @@ def _run_on(client, wf, out_dir: Path, todo: list[Scenario], n_skip: int, n_all:
 def _run_traffic(wf, out_dir, workers, scenarios, progress, scheduler, rerun_stale):
     grid = scenarios if scenarios is not None else scenarios_of(wf)
     todo, stored = plan(wf, out_dir, grid, rerun_stale)  # before anything is written
-    store.remove_stale_temporaries(out_dir)
+    catalog.remove_stale_temporaries(out_dir)
     entries: dict[str, Fingerprint] = {}
     for sid, fp in stored.items():
         entries.update(partition_entries(sid, fp))
