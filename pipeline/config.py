@@ -126,11 +126,11 @@ class HumanConfig:
     # "w99": our compiled Wiedemann 99 as VISSIM defines it, with a per-driver perception
     # delay and a collision-freedom guard (pipeline/traffic/human, docs/calibration.md);
     # "sumo-w99": SUMO's own W99 with action_step_s (the model before issue 18).
-    # The default stays "sumo-w99" for this release: "w99" (following = "cc7") no longer has the
-    # first version's acceleration defect (mean |a| at v >= 10 m/s 0.33-0.36 m/s^2 at 2000 veh/h
-    # against 1.06 with "hold" and 0.52-0.54 for sumo-w99) but its calibration table does not
-    # pass yet: 1-2 waves per hour at 2000 veh/h (target 3) and 10.3 % short on one seed
-    # (target 2-8 %) (docs/calibration.md, "Result").
+    # The default stays "sumo-w99" for this release: "w99" (following = "cc7", start_rule =
+    # "leader") has no acceleration defect (mean |a| at v >= 10 m/s 0.36-0.41 m/s^2 at 2000 veh/h
+    # against 0.52-0.54 for sumo-w99) and jams of the measured shape, but its calibration table
+    # does not pass yet: 3 / 3 / 2 waves per hour at 2000 veh/h (target 3) and 10.4 % short on
+    # the seed whose demand is 2088 veh/h (target 2-8 %) (docs/calibration.md, "Result").
     model: str = _f("sumo-w99", choices=("w99", "sumo-w99"),
                     doc="human car-following model: sumo-w99 (SUMO's W99, the default) or w99 "
                         "(our VISSIM-style W99 with waves; see docs/calibration.md)")
