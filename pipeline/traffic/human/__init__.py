@@ -47,9 +47,9 @@ class _Params(ctypes.Structure):
     _fields_ = [(n, c_double) for n in (
         "cc0", "cc2", "cc3", "cc4", "cc5", "cc6", "cc7", "cc8", "cc9", "dt_s", "decel_mps2",
         "emergency_mps2", "guard_margin_m", "accel_b1", "accel_m1", "accel_b2", "accel_m2",
-        "free_gap_m", "stand_speed_mps", "start_speed_mps")] + [("hist", c_int32), ("anticipate", c_int32),
-                                                ("follow_hold", c_int32),
-                                                ("start_hold", c_int32)]
+        "free_gap_m", "stand_speed_mps", "start_speed_mps")] + [
+            ("hist", c_int32), ("anticipate", c_int32), ("follow_hold", c_int32),
+            ("start_hold", c_int32)]
 
 
 _LIB: dict[str, ctypes.CDLL] = {}
@@ -144,8 +144,9 @@ class HumanDrivers:
         self._p = _Params(p.cc0_m, p.cc2_m, p.cc3_s, p.cc4_mps, p.cc5_mps, p.cc6, p.cc7_mps2,
                           p.cc8_mps2, p.cc9_mps2, p.dt_s, p.decel_mps2, p.emergency_mps2,
                           p.guard_margin_m, p.accel_b1, p.accel_m1, p.accel_b2, p.accel_m2,
-                          p.free_gap_m, p.stand_speed_mps, p.start_speed_mps, self.hist, int(p.anticipate),
-                          int(p.following == "hold"), int(p.start_rule == "leader"))
+                          p.free_gap_m, p.stand_speed_mps, p.start_speed_mps, self.hist,
+                          int(p.anticipate), int(p.following == "hold"),
+                          int(p.start_rule == "leader"))
         self.cc1 = np.ascontiguousarray(np.nan_to_num(cc1_s, nan=0.9), dtype=np.float64)
         self.vdes = np.ascontiguousarray(desired_mps, dtype=np.float64)
         self.delay = np.ascontiguousarray(np.round(np.nan_to_num(reaction_s) / p.dt_s),
@@ -155,7 +156,9 @@ class HumanDrivers:
         self.ring = np.zeros(n * self.hist * 5, np.float64)
         self.count = np.zeros(n, np.int32)
         self.a_old = np.zeros(n, np.float64)
-        self.stand = np.full(n, -1, np.int32)  # -1 moving; >= 0 standing (steps leader gone)
+        # start_rule "leader": -1 moving; >= 0 standing (steps its leader has been gone);
+        # -2 started, not yet faster than stand_speed_mps
+        self.stand = np.full(n, -1, np.int32)
         self._lib = _lib()
         self._state = [a.ctypes.data for a in (self.cc1, self.vdes, self.delay,
                                                self.start_delay, self.ring,

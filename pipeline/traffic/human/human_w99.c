@@ -120,8 +120,8 @@ int human_step(const HumanParams *p, int32_t m, const int64_t *k, const double *
         slot[4] = a_old[kk];
         count[kk] = c + 1;
         /* the observation delay_steps ago (the oldest one while the history is shorter) */
-        /* a stopped driver reacts to its leader's start later than a moving one reacts
-           (start-up delay, "slow-to-start") */
+        /* start_rule "speed" (the first version): a standing driver sees with its start-up
+           delay; "leader" keeps the perception delay and holds the start (below) */
         int32_t back = (!p->start_hold && v_now[i] < p->stand_speed_mps) ? start_delay_steps[kk]
                                                                           : delay_steps[kk];
         if (back > c) back = c;
