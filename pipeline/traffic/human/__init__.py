@@ -156,6 +156,15 @@ class HumanDrivers:
         self._state = [a.ctypes.data for a in (self.cc1, self.vdes, self.delay,
                                                self.start_delay, self.ring,
                                                self.count, self.a_old)]
+        # The step's inputs and outputs in buffers of the run's size, their addresses taken
+        # once: ``ndarray.ctypes`` builds Python objects each time, and ten of them a step cost
+        # more than the compiled step itself and kept the garbage collector busy (a profile of
+        # a 10-min all-human run at 2000 veh/h: 14 % of the run in gc, 1.6 % in the property).
+        self._inputs = (np.empty(n, np.int64),) + tuple(np.empty(n, np.float64)
+                                                        for _ in range(6))
+        self._outputs = (np.empty(n, np.float64), np.empty(n, np.int8), np.empty(n, np.int8))
+        self._io = [a.ctypes.data for a in self._inputs + self._outputs]
+        self._pp = ctypes.byref(self._p)
         self.guard_activations = 0
 
     def reset(self, k: np.ndarray) -> None:
@@ -168,15 +177,11 @@ class HumanDrivers:
              u_free: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Accelerations (m/s^2), W99 regime codes and guard flags for the humans ``k``."""
         m = len(k)
-        args = [np.ascontiguousarray(a, dtype=t) for a, t in (
-            (k, np.int64), (speed_mps, np.float64), (gap_m, np.float64),
-            (leader_speed_mps, np.float64), (leader_accel_mps2, np.float64),
-            (u_slower, np.float64), (u_free, np.float64))]
-        acc = np.empty(m, np.float64)
-        regime = np.empty(m, np.int8)
-        guard = np.empty(m, np.int8)
-        n_g = self._lib.human_step(ctypes.byref(self._p), m, *[a.ctypes.data for a in args],
-                                   *self._state, acc.ctypes.data, regime.ctypes.data,
-                                   guard.ctypes.data)
+        for buf, a in zip(self._inputs, (k, speed_mps, gap_m, leader_speed_mps,
+                                         leader_accel_mps2, u_slower, u_free)):
+            buf[:m] = a
+        io = self._io
+        n_g = self._lib.human_step(self._pp, m, *io[:7], *self._state, *io[7:])
         self.guard_activations += n_g
-        return acc, regime, guard
+        acc, regime, guard = self._outputs
+        return acc[:m].copy(), regime[:m].copy(), guard[:m].copy()
