@@ -105,6 +105,8 @@ SCENARIO_KEYS = ("flow_vph", "penetration", "seed", "cav_controller")
 # Per-vehicle quantities summed per group; the fuel is the SOC-corrected one (see stage docs).
 _SUMS = {"fuel_l": "fuel_soc_corrected_l", "electricity_kwh": "electricity_kwh",
          "energy_mj": "energy_mj", "distance_m": "distance_m"}
+#: The energy table's columns the fleet table is made of (read alone: a third of the table).
+FLEET_INPUTS = ("scenario_id", "powertrain", "driver", "status", "reason", *_SUMS.values())
 
 
 def read_scenarios(out_dir: Path) -> dict[str, dict]:
@@ -247,7 +249,7 @@ def write_fleet(out_dir: Path, fingerprint=None) -> pd.DataFrame:
     (``fingerprint``: a ``pipeline.provenance.Fingerprint`` stored in the file's metadata)."""
     out_dir = Path(out_dir)
     try:
-        energy = catalog.energy.read_dataset(out_dir)
+        energy = catalog.energy.read_dataset(out_dir, columns=list(FLEET_INPUTS))
     except FileNotFoundError:
         return pd.DataFrame()
     scen = read_scenarios(out_dir)

@@ -180,17 +180,7 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
         expected: dict[str, int] = {}
         results: dict[str, list[pa.Table]] = {}
         plans = {}
-        n_evals = 0
-        for sid in scenario_ids:
-            chunks, n_vehicles = plan_chunks(out_dir, sid, per_task)
-            plans[sid] = chunks
-            expected[sid] = n_vehicles * len(fmu_pairs)
-            pending[sid] = len(chunks)
-            results[sid] = []
-            n_evals += expected[sid]
-            if not chunks:  # a scenario without vehicles is done: an empty partition
-                _write_scenario(out_dir, sid, [], 0, fingerprints[sid], batch)
-        queue = [sid for sid in scenario_ids if plans[sid]]
+        n_evals = n_tasks = 0
         ac = as_completed()
 
         def submit(sid: str) -> None:
@@ -211,14 +201,29 @@ def _run_tasks(out_dir: Path, scenario_ids: list[str], rules: dict[str, CycleRul
                 futures[fut] = sid
                 ac.add(fut)
 
-        # Submitted scenario by scenario: dask favours earlier submissions, so scenarios
-        # complete (and are written and freed) roughly in order. By value, only a few
-        # scenarios are in flight; the next is submitted as one is written.
+        # Submitted scenario by scenario as each is planned, so the workers start on the first
+        # while the driver plans the rest (planning reads every trajectory file's id and time
+        # columns: 13 % of the default study's energy stage on 2 workers when it all came
+        # first). dask favours earlier submissions, so scenarios complete (and are written and
+        # freed) roughly in order. By value, only a few scenarios are in flight; the next is
+        # submitted as one is written.
         window = (SHIPPED_PER_WORKER * cluster.n_workers(client) if by_value
-                  else len(queue))
-        n_tasks = sum(len(c) for c in plans.values())
-        for sid in queue[:window]:
-            submit(sid)
+                  else len(scenario_ids))
+        queue = []
+        for sid in scenario_ids:
+            chunks, n_vehicles = plan_chunks(out_dir, sid, per_task)
+            plans[sid] = chunks
+            expected[sid] = n_vehicles * len(fmu_pairs)
+            pending[sid] = len(chunks)
+            results[sid] = []
+            n_evals += expected[sid]
+            n_tasks += len(chunks)
+            if not chunks:  # a scenario without vehicles is done: an empty partition
+                _write_scenario(out_dir, sid, [], 0, fingerprints[sid], batch)
+                continue
+            queue.append(sid)
+            if len(queue) <= window:
+                submit(sid)
         rest = iter(queue[window:])
 
         def next_scenario() -> None:
