@@ -105,8 +105,6 @@ SCENARIO_KEYS = ("flow_vph", "penetration", "seed", "cav_controller")
 # Per-vehicle quantities summed per group; the fuel is the SOC-corrected one (see stage docs).
 _SUMS = {"fuel_l": "fuel_soc_corrected_l", "electricity_kwh": "electricity_kwh",
          "energy_mj": "energy_mj", "distance_m": "distance_m"}
-#: The energy table's columns the fleet table is made of (read alone: a third of the table).
-FLEET_INPUTS = ("scenario_id", "powertrain", "driver", "status", "reason", *_SUMS.values())
 
 
 def read_scenarios(out_dir: Path) -> dict[str, dict]:
@@ -249,7 +247,10 @@ def write_fleet(out_dir: Path, fingerprint=None) -> pd.DataFrame:
     (``fingerprint``: a ``pipeline.provenance.Fingerprint`` stored in the file's metadata)."""
     out_dir = Path(out_dir)
     try:
-        energy = catalog.energy.read_dataset(out_dir, columns=list(FLEET_INPUTS))
+        # Every column, not only the nine the fleet table sums: reading a page verifies its
+        # checksum, and this is the one read of a partition that an earlier run wrote, so a
+        # damaged one is caught here (exit CORRUPT) instead of being counted as fine.
+        energy = catalog.energy.read_dataset(out_dir)
     except FileNotFoundError:
         return pd.DataFrame()
     scen = read_scenarios(out_dir)
