@@ -18,13 +18,10 @@ import numpy as np
 
 from pipeline.control.base import ControlOutput, LeaderInfo, VehicleState
 from pipeline.control.comm import SlotPlans
-from pipeline.control.mpc.fleet import FleetOutput
+from pipeline.control.mpc.fleet import LANE_END_KEY, FleetOutput
 from pipeline.control.status import MPCMode, QPStatus
 from pipeline.control.plugin import ControllerSpec, load_class
 from pipeline.errors import ControllerError
-
-#: The PV key the network loop passes for a lane end it treats as a stopped obstacle.
-LANE_END_KEY = -2
 
 
 class _Buffers:

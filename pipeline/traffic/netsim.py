@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.config import Workflow
+from pipeline.control.mpc.fleet import LANE_END_KEY
 from pipeline.traffic import scenario as scn
 from pipeline.traffic.loop import LeaderInputs, Observation, RunResult, VehicleCalls
 from pipeline.traffic.recorder import Recorder
@@ -54,7 +55,6 @@ from pipeline.traffic.recorder import Recorder
 # braking; ISO 15622 ACC systems may brake at up to 3.5 m/s^2 on their own).
 LANE_END_DECEL_MPS2 = 3.0
 LANE_END_MARGIN_M = 20.0
-LANE_END_KEY = -2  # the PV key of the lane-end obstacle (vehicle indices are >= 0)
 
 # Route-bound lane changes of CAVs (issue 12). The MPC sets the acceleration every step, so a
 # CAV never gets SUMO's lane-change speed adjustments (LC2013 slows a blocked changer down to a

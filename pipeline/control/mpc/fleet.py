@@ -26,6 +26,8 @@ Per-step inputs (all length m, index i = one CAV):
   _relax_for_new_leader`` and the graded branch of ``_safe_command``) start when the key
   changes to a nearer PV or a PV follows a step without one; both backends keep that state per
   slot. None = every PV the same anonymous one (what the single-lane loop passes).
+  ``LANE_END_KEY`` (-2) is the key of a lane end the network loop passes as a stopped
+  obstacle.
 * ``arrived``: whether this step's broadcast of each CAV reaches its receivers (drawn by the
   caller, docs/method.md section 3.3: each of ``copies`` copies arrives with p = 0.86), visible from the next
   step on (the one-step V2V delay).
@@ -37,6 +39,9 @@ Outputs (length m): ``accel_mps2`` (command to apply), ``status`` (``QPStatus.co
 from __future__ import annotations
 
 import numpy as np
+
+#: The PV key of a lane end treated as a stopped obstacle (vehicle keys are >= 0, -1: none).
+LANE_END_KEY = -2
 
 from pipeline.control.base import LeaderInfo, VehicleState
 from pipeline.control.comm import SlotPlans
