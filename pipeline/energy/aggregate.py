@@ -247,6 +247,9 @@ def write_fleet(out_dir: Path, fingerprint=None) -> pd.DataFrame:
     (``fingerprint``: a ``pipeline.provenance.Fingerprint`` stored in the file's metadata)."""
     out_dir = Path(out_dir)
     try:
+        # Every column, not only the nine the fleet table sums: reading a page verifies its
+        # checksum, and this is the one read of a partition that an earlier run wrote, so a
+        # damaged one is caught here (exit CORRUPT) instead of being counted as fine.
         energy = catalog.energy.read_dataset(out_dir)
     except FileNotFoundError:
         return pd.DataFrame()
