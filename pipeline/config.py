@@ -158,6 +158,14 @@ class HumanConfig:
                          doc="w99: start-up delay counted from the leader's departure "
                              "(leader) or used as the perception delay of a standing driver "
                              "(speed, the first version)")
+    # 1.0: the driver sees its own speed as late as the gap and its leader (the model as it
+    # was); < 1: earlier. The split is a modelling choice: Treiber, Kesting & Helbing (2006)
+    # separate reaction time from estimation errors, and the own speed (vestibular, optical
+    # flow) is not the same stimulus as the leader's gap (docs/calibration.md).
+    own_speed_delay_share: float = _f(1.0, lo=0.0, hi=1.0,
+                                      doc="w99: the own speed is seen this share of the "
+                                          "perception delay late (1 = as late as the gap, "
+                                          "0 = at once)")
     anticipation: bool = _f(False, doc="w99: drivers extrapolate what they perceived over "
                                        "their delay (Treiber, Kesting, Helbing 2006)")
     # Regime f (following): "cc7" = the oscillation acceleration +-CC7 towards the leader's

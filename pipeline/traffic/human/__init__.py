@@ -47,7 +47,7 @@ class _Params(ctypes.Structure):
     _fields_ = [(n, c_double) for n in (
         "cc0", "cc2", "cc3", "cc4", "cc5", "cc6", "cc7", "cc8", "cc9", "dt_s", "decel_mps2",
         "emergency_mps2", "guard_margin_m", "accel_b1", "accel_m1", "accel_b2", "accel_m2",
-        "free_gap_m", "stand_speed_mps", "start_speed_mps")] + [
+        "free_gap_m", "stand_speed_mps", "start_speed_mps", "own_speed_share")] + [
             ("hist", c_int32), ("anticipate", c_int32), ("follow_hold", c_int32),
             ("start_hold", c_int32)]
 
@@ -119,6 +119,7 @@ class HumanModel:
     anticipate: bool
     following: str = "hold"
     start_rule: str = "leader"
+    own_speed_delay_share: float = 1.0
 
     @classmethod
     def from_workflow(cls, wf) -> "HumanModel":
@@ -129,7 +130,7 @@ class HumanModel:
                    v.accel_b2, v.accel_m2, h.free_gap_m,
                    h.stand_speed_mps, h.start_speed_mps,
                    int(round(max(h.reaction_max_s, h.start_reaction_max_s) / wf.road.step_s)),
-                   h.anticipation, h.following, h.start_rule)
+                   h.anticipation, h.following, h.start_rule, h.own_speed_delay_share)
 
 
 class HumanDrivers:
@@ -144,7 +145,8 @@ class HumanDrivers:
         self._p = _Params(p.cc0_m, p.cc2_m, p.cc3_s, p.cc4_mps, p.cc5_mps, p.cc6, p.cc7_mps2,
                           p.cc8_mps2, p.cc9_mps2, p.dt_s, p.decel_mps2, p.emergency_mps2,
                           p.guard_margin_m, p.accel_b1, p.accel_m1, p.accel_b2, p.accel_m2,
-                          p.free_gap_m, p.stand_speed_mps, p.start_speed_mps, self.hist,
+                          p.free_gap_m, p.stand_speed_mps, p.start_speed_mps,
+                          p.own_speed_delay_share, self.hist,
                           int(p.anticipate), int(p.following == "hold"),
                           int(p.start_rule == "leader"))
         self.cc1 = np.ascontiguousarray(np.nan_to_num(cc1_s, nan=0.9), dtype=np.float64)

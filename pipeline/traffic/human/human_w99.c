@@ -24,6 +24,8 @@ typedef struct {
                                most this fast until it starts; 0: below this the start-up
                                delay replaces the perception delay (the first version) */
     double start_speed_mps; /* start_hold 1: a leader faster than this has departed */
+    double own_speed_share; /* the driver's own speed is seen this share of its perception
+                               delay late (1: as late as the gap and the leader; 0: at once) */
     int32_t hist;           /* ring buffer length per driver (> largest delay in steps) */
     int32_t anticipate;     /* 1: extrapolate the delayed observation over the delay (HDM) */
     int32_t follow_hold;    /* 1: regime f holds the previous acceleration; 0: +-CC7 only */
@@ -128,12 +130,21 @@ int human_step(const HumanParams *p, int32_t m, const int64_t *k, const double *
         if (back > H - 1) back = H - 1;
         const double *o = r + (size_t)((c - back) % H) * OBS;
         const double v = v_now[i];
-        double gap_d = o[0], v_d = o[1], vl_d = o[2], al_d = o[3];
+        /* The own speed (vestibular and optical flow) is a different stimulus from the gap
+           and the leader: its delay may be a share of the perception delay. Share 1 reads the
+           same slot as the rest, bit for bit. */
+        const double *ov = o;
+        int32_t back_v = back;
+        if (p->own_speed_share < 1.0) {
+            back_v = (int32_t)floor(p->own_speed_share * back + 0.5);
+            ov = r + (size_t)((c - back_v) % H) * OBS;
+        }
+        double gap_d = o[0], v_d = ov[1], vl_d = o[2], al_d = o[3];
         if (p->anticipate && back > 0) {
             /* Temporal anticipation of the human driver model (Treiber, Kesting, Helbing 2006):
                own speed extrapolated with the own acceleration, speed difference held. */
             const double tau = back * p->dt_s, dvd = vl_d - v_d;
-            v_d = fmax(0.0, v_d + tau * o[4]);
+            v_d = fmax(0.0, v_d + back_v * p->dt_s * ov[4]);
             vl_d = fmax(0.0, v_d + dvd);
             gap_d = gap_d + tau * dvd;
         }

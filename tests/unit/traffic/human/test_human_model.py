@@ -60,6 +60,24 @@ def test_the_driver_sees_the_situation_its_reaction_time_late():
     assert seen[:7] == [0] * 7 and seen[7] != 0
 
 
+@pytest.mark.parametrize("share, seen_step", [(1.0, 4), (0.5, 9), (0.0, 14)])
+def test_the_own_speed_is_seen_its_share_of_the_perception_delay_late(share, seen_step):
+    # Free driving (W99's free acceleration depends on the perceived own speed), reaction
+    # 1.0 s = 10 steps. The own speed is 2 m/s for steps 0-4, 5 m/s for 5-9, 8 m/s from 10.
+    # At step 14 the driver sees its speed of step 14 - round(share * 10): step 4 (2 m/s) at
+    # share 1, step 9 (5 m/s) at 0.5, step 14 (8 m/s) at 0.
+    d = _drivers(1, vdes=25.0, reaction=1.0, own_speed_delay_share=share)
+    speeds = [2.0] * 5 + [5.0] * 5 + [8.0] * 5
+    for v in speeds:
+        a, regime, _ = d.step(np.arange(1), np.array([v]), np.full(1, np.nan),
+                              np.full(1, np.nan), np.zeros(1), np.full(1, 0.5), np.zeros(1))
+    h, v80 = WF.humans, 80 / 3.6
+    v_seen = speeds[seen_step]
+    expected = h.cc8_mps2 + (h.cc9_mps2 - h.cc8_mps2) * v_seen / v80  # u_free = 0
+    assert regime[0] == 0
+    assert a[0] == pytest.approx(expected, rel=1e-12)
+
+
 @pytest.mark.parametrize("u", [0.0, 1.0])
 @pytest.mark.parametrize("reaction", [0.6, 1.0])
 def test_a_platoon_behind_an_emergency_braking_leader_does_not_collide(u, reaction):
