@@ -194,7 +194,8 @@ def test_a_declared_controller_file_travels_to_blind_workers(blind):
 
     c, hidden = blind
     (hidden / "own-controller").mkdir()
-    wf = _workflow(hidden / "own-controller")
+    # The shortest road and window the traffic stage accepts: the equality is the point.
+    wf = _workflow(hidden / "own-controller", duration_s=20, extra="[road]\nlength_m = 1200\n")
     remote, local = hidden / "own-controller" / "remote", hidden / "own-controller" / "local"
     r = _run(["run", "traffic", "-w", str(wf), "--scheduler", c.address, "--out", str(remote),
               "-q"])
