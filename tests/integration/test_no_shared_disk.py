@@ -204,3 +204,5 @@ def test_a_declared_controller_file_travels_to_blind_workers(blind):
     assert l_.returncode == 0, l_.stderr
     a, b = _digests(remote, "trajectories"), _digests(local, "trajectories")
     assert a and a == b
+    driven = pd.read_parquet(remote / "trajectories", columns=["controller"])["controller"]
+    assert (driven == "gap").any()  # the shipped class did drive CAVs
