@@ -2,7 +2,8 @@
 
 The stages and the report meet only through these datasets; no other module spells a dataset's
 path. The file mechanics (atomic writes, checksums, fingerprints in the metadata) are
-``pipeline.store``'s; this module says which file is which. Layout of ``DIR`` (``--out``):
+``pipeline.store``'s; this module says which file is which, and keeps the folder's manifest
+(``read_manifest``, ``update_manifest``, ``check_content``). Layout of ``DIR`` (``--out``):
 
     trajectories/scenario_id=<id>/part-0.parquet   TRAJECTORY, one partition per scenario
     vehicles/scenario_id=<id>/part-0.parquet       VEHICLES: route and control volume per vehicle
@@ -244,7 +245,8 @@ def read_scenarios(out_dir: Path) -> pd.DataFrame | None:
         parts = sorted(scenario_rows.path(out_dir).glob("*.parquet"))
         if not parts:
             return None
-        df = pd.concat([store.read_table(p, out_dir).to_pandas() for p in parts], ignore_index=True)
+        df = pd.concat([store.read_table(p, out_dir).to_pandas() for p in parts],
+                       ignore_index=True)
     return df.drop_duplicates("scenario_id", keep="last").reset_index(drop=True)
 
 
