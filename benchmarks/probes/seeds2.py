@@ -1,8 +1,8 @@
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]  # the repository
 import sys, pathlib, tempfile
 import numpy as np
-sys.path.insert(0, str(ROOT)); sys.path.insert(0, str(ROOT / "benchmarks" / "probes"))
-import tw_seed as tw
+sys.path.insert(0, str(ROOT)); sys.path.insert(0, str(ROOT / "tests" / "integration"))
+import test_waves as tw
 from scipy.stats import theilslopes
 orig = tw.load_workflow
 over = sys.argv[1:]

@@ -14,6 +14,8 @@ from pipeline.traffic.commanded import HumanLoop
 
 pytestmark = pytest.mark.integration
 
+# The scenario seed of the drivers' random draws (benchmarks/probes/seeds2.py varies it).
+SEED = 1
 N = 40
 V0 = 22.0
 HEADWAY_S = 1.3
@@ -47,7 +49,7 @@ def _platoon(tmp_path, model: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                  "--no-step-log", "true", "--no-warnings", "true", "--seed", "1"])
     demand = scn.Demand(ids, np.zeros(N), np.zeros(N, bool), np.full(N, 25.0),
                         np.full(N, 1.2))
-    sc = scn.Scenario(2000.0, 0.0, 1, "none", wf.cav.max_speed_mps)
+    sc = scn.Scenario(2000.0, 0.0, SEED, "none", wf.cav.max_speed_mps)
     veh_api = traci.vehicle
     loop = HumanLoop(wf, sc, demand, veh_api, veh_api.setAcceleration) \
         if model == "w99" else None
