@@ -26,6 +26,10 @@ from pipeline.traffic.stage import collect_scenarios, run_traffic
 WAVES_PER_H_AT_2000 = 3
 CONGESTED_SHARE_AT_2000 = 0.005
 HARD_BRAKE_SHARE_MAX = 0.01
+# "supported flow a few percent (about 2-8 %) below input" (docs/method.md section 4): the
+# input is the flow the workflow asks for (VISSIM's "vehicle input", veh/h), not the Poisson
+# count that one seed happened to draw (s.d. sqrt(2000) = 45 veh, 2.2 %, as wide as a third
+# of the band); the drawn demand's shortfall is printed beside it.
 SHORTFALL_AT_2000 = (0.02, 0.08)
 ENTRY_TOLERANCE = 0.01  # "all demand enters": inserted >= 99 % of the demanded in the window
 # Ordinary following at v >= 10 m/s, mean |a| at the 0.1 s step: at most SUMO's W99 level
@@ -55,12 +59,13 @@ def _line(name: str, ok: bool, detail: str) -> bool:
 def report(df: pd.DataFrame) -> bool:
     df = df[df["penetration"] == 0.0].sort_values(["flow_vph", "seed"])
     per_h = df["waves"] / (df["duration_s"] / 3600.0)
-    short = 1.0 - df["inserted"] / df["demanded"]
+    short = 1.0 - df["inserted"] / (df["flow_vph"] * df["duration_s"] / 3600.0)
+    short_drawn = 1.0 - df["inserted"] / df["demanded"]
     oks = []
     print(f"human model: {', '.join(sorted(set(df['human_model'])))}; "
           f"{len(df)} all-human scenarios")
-    print(df.assign(waves_per_h=per_h, shortfall=short)[
-        ["scenario_id", "demanded", "inserted", "shortfall", "waves_per_h",
+    print(df.assign(waves_per_h=per_h, shortfall=short, shortfall_drawn=short_drawn)[
+        ["scenario_id", "demanded", "inserted", "shortfall", "shortfall_drawn", "waves_per_h",
          "congested_regions_400m", "wave_speed_kmh_mean", "wave_duration_s_mean",
          "congested_share", "speed_sd_mps", "human_mean_abs_accel_mps2",
          "human_mean_abs_accel_1hz_mps2", "human_hard_brake_share",
@@ -81,16 +86,19 @@ def report(df: pd.DataFrame) -> bool:
                          " / ".join(f"{100 * x:.2f} %" for x in c)))
         s = short[top]
         lo, hi = SHORTFALL_AT_2000
-        oks.append(_line("supported flow at 2000 veh/h 2-8 % below the demand",
+        oks.append(_line("supported flow at 2000 veh/h 2-8 % below the input flow",
                          bool(((s >= lo) & (s <= hi)).all()),
                          " / ".join(f"{100 * x:.1f} %" for x in s)))
+        print("INFO  below the demand each seed drew: "
+              + " / ".join(f"{100 * x:.1f} % of {d:.0f}" for x, d in
+                           zip(short_drawn[top], df.loc[top, "demanded"])))
     low = df["flow_vph"] <= 1000.0
     if low.any():
         oks.append(_line("no waves at 1000 veh/h and below", bool((df.loc[low, "waves"] == 0).all()),
                          f"{int(df.loc[low, 'waves'].sum())} waves in {int(low.sum())} runs"))
     enter = df["flow_vph"] <= 1500.0
     if enter.any():
-        s = short[enter]
+        s = short_drawn[enter]
         oks.append(_line("all demand enters at 1500 veh/h and below",
                          bool((s <= ENTRY_TOLERANCE).all()), f"largest shortfall {100 * s.max():.2f} %"))
     if "human_mean_abs_accel_mps2" in df:

@@ -126,20 +126,20 @@ class HumanConfig:
     # "w99": our compiled Wiedemann 99 as VISSIM defines it, with a per-driver perception
     # delay and a collision-freedom guard (pipeline/traffic/human, docs/calibration.md);
     # "sumo-w99": SUMO's own W99 with action_step_s (the model before issue 18).
-    # The default stays "sumo-w99" for this release: "w99" (following = "cc7", start_rule =
-    # "leader") has no acceleration defect (mean |a| at v >= 10 m/s 0.36-0.41 m/s^2 at 2000 veh/h
-    # against 0.52-0.54 for sumo-w99) and jams of the measured shape, but its calibration table
-    # does not pass yet: 3 / 3 / 2 waves per hour at 2000 veh/h (target 3) and 10.4 % short on
-    # the seed whose demand is 2088 veh/h (target 2-8 %) (docs/calibration.md, "Result").
-    model: str = _f("sumo-w99", choices=("w99", "sumo-w99"),
-                    doc="human car-following model: sumo-w99 (SUMO's W99, the default) or w99 "
-                        "(our VISSIM-style W99 with waves; see docs/calibration.md)")
+    # The default is "w99" since issue 18: with the own-speed share 0.5 and a 0.6-1.0 s
+    # perception delay it meets every calibration target on seeds 1-6 (docs/calibration.md,
+    # "Result"): 3-4 waves per hour at 2000 veh/h moving upstream at 10-14 km/h, 5.1-6.8 %
+    # below the input flow, no braking beyond 6 m/s^2, 0 collisions.
+    model: str = _f("w99", choices=("w99", "sumo-w99"),
+                    doc="human car-following model: w99 (our VISSIM-style W99 with waves, the "
+                        "default; see docs/calibration.md) or sumo-w99 (SUMO's W99, the model "
+                        "before issue 18)")
     action_step_s: float = _f(0.8, lo=0.0, hi=3.0,
                               doc="sumo-w99 only: driver reaction (SUMO actionStepLength); "
                                   "0 = every step")
-    reaction_min_s: float = _f(0.65, lo=0.0, hi=3.0,
+    reaction_min_s: float = _f(0.6, lo=0.0, hi=3.0,
                                doc="w99: perception delay drawn per driver, uniform from this")
-    reaction_max_s: float = _f(1.05, lo=0.0, hi=3.0, doc="... to this")
+    reaction_max_s: float = _f(1.0, lo=0.0, hi=3.0, doc="... to this")
     start_reaction_min_s: float = _f(0.9, lo=0.0, hi=5.0,
                                      doc="w99: start-up delay of a stopped driver, uniform "
                                          "per driver from this")
@@ -158,11 +158,11 @@ class HumanConfig:
                          doc="w99: start-up delay counted from the leader's departure "
                              "(leader) or used as the perception delay of a standing driver "
                              "(speed, the first version)")
-    # 1.0: the driver sees its own speed as late as the gap and its leader (the model as it
-    # was); < 1: earlier. The split is a modelling choice: Treiber, Kesting & Helbing (2006)
+    # 1.0: the driver sees its own speed as late as the gap and its leader (the model before
+    # the calibration); < 1: earlier. 0.5 is the calibrated default (docs/calibration.md). The split is a modelling choice: Treiber, Kesting & Helbing (2006)
     # separate reaction time from estimation errors, and the own speed (vestibular, optical
     # flow) is not the same stimulus as the leader's gap (docs/calibration.md).
-    own_speed_delay_share: float = _f(1.0, lo=0.0, hi=1.0,
+    own_speed_delay_share: float = _f(0.5, lo=0.0, hi=1.0,
                                       doc="w99: the own speed is seen this share of the "
                                           "perception delay late (1 = as late as the gap, "
                                           "0 = at once)")

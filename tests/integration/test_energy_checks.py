@@ -148,25 +148,65 @@ def test_injected_defects_fail_with_their_reason(sumo, fmu_pairs, tmp_path):
                                   f"failed: trace not followed ({err:.4g} m/s, limit 0.25 m/s)")
 
 
+def _surge(car: pd.DataFrame, at_m: float, accel_mps2: float = 3.5, half_s: float = 1.5
+           ) -> pd.DataFrame:
+    """``car`` with a surge where it passes ``at_m`` (inside the control volume, where the
+    trace error counts): +accel for half_s, then -accel back to the recorded speed, positions
+    and accelerations kept consistent (the input checks pass). At 20-25 m/s it asks 1868 kg x
+    3.5 m/s^2 x 22 m/s = 144 kW at the wheels on top of the road load, more than the three
+    powertrains deliver there: none follows it exactly."""
+    dt = 0.1
+    n = int(round(half_s / dt))
+    k = int(np.searchsorted(car.position_m.to_numpy(), at_m))
+    out = car.copy()
+    dv = np.r_[np.arange(1, n + 1), np.arange(n - 1, -1, -1)] * accel_mps2 * dt
+    v = out.speed_mps.to_numpy(dtype=float).copy()
+    v[k + 1: k + 1 + 2 * n] += dv
+    x = out.position_m.to_numpy(dtype=float).copy()
+    extra = np.cumsum(0.5 * (np.r_[0.0, dv[:-1]] + dv) * dt)  # ballistic, as SUMO integrates
+    x[k + 1: k + 1 + 2 * n] += extra
+    x[k + 1 + 2 * n:] += extra[-1]
+    out["speed_mps"], out["position_m"] = v.astype(car.speed_mps.dtype), x.astype(car.position_m.dtype)
+    a = np.r_[out.accel_mps2.iloc[0], np.diff(out.speed_mps.to_numpy(dtype=float)) / dt]
+    out["accel_mps2"] = a.astype(car.accel_mps2.dtype)
+    return out
+
+
 def test_trace_error_above_the_threshold_fails_the_row(sumo, fmu_pairs, tmp_path):
     wf, _, sid, traj, rules = sumo
-    # ten human vehicles: their W99 accelerations are what a powertrain may not follow exactly
-    humans = sorted(traj[traj.driver == "human"].vehicle_id.unique())
-    ids = tuple(humans[len(humans) // 3: len(humans) // 3 + 10])
-    base = _evaluate(tmp_path / "a", sid, traj, rules, fmu_pairs, ids)
+    # Humans drive calmly since issue 18: every SUMO trace here is followed exactly (trace
+    # error 0). So five human traces as recorded and the same five with a surge that no
+    # powertrain can follow; the first run's limit (5 m/s, the largest allowed) lets every
+    # surge row be evaluated and carry its error.
+    g = traj[traj.driver == "human"].groupby("vehicle_id")
+    span = g.agg(x0=("position_m", "min"), x1=("position_m", "max"), t0=("time_s", "min"))
+    full = sorted(span[(span.x0 < 10) & (span.x1 > rules.road_length_m - 10)
+                       & (span.t0 > rules.warmup_end_s)].index)[:5]
+    assert len(full) == 5
+    surged = [_surge(traj[traj.vehicle_id == v].sort_values("time_s").reset_index(drop=True),
+                     rules.road_length_m / 2).assign(vehicle_id=f"{v}_surge") for v in full]
+    traj = pd.concat([traj, *surged], ignore_index=True)
+    ids = tuple(sorted([*full, *(f"{v}_surge" for v in full)]))
     limit = 0.02
-    strict_rules = CycleRules.from_workflow(
-        load_workflow(ROOT / "workflows" / "smoke.toml",
-                      SETTINGS + [f"energy.max_trace_error_mps={limit}"]),
-        rules.warmup_end_s, rules.window_end_s - rules.warmup_end_s)
-    assert strict_rules.max_trace_error_mps == limit
-    strict = _evaluate(tmp_path / "b", sid, traj, strict_rules, fmu_pairs, ids)
+
+    def rules_at(limit_mps: float) -> CycleRules:
+        r = CycleRules.from_workflow(
+            load_workflow(ROOT / "workflows" / "smoke.toml",
+                          SETTINGS + [f"energy.max_trace_error_mps={limit_mps}"]),
+            rules.warmup_end_s, rules.window_end_s - rules.warmup_end_s)
+        assert r.max_trace_error_mps == limit_mps
+        return r
+
+    base = _evaluate(tmp_path / "a", sid, traj, rules_at(5.0), fmu_pairs, ids)
+    strict = _evaluate(tmp_path / "b", sid, traj, rules_at(limit), fmu_pairs, ids)
     strict_text = row_texts(strict)
     key = ["vehicle_id", "powertrain"]
     both = base.merge(strict.assign(text=strict_text), on=key, suffixes=("", "_strict"))
-    evaluated = both[both.status == "ok"]  # (the default run's ok rows carry their error)
+    evaluated = both[both.status == "ok"]  # (the first run's ok rows carry their error)
     above = evaluated.max_trace_error_mps > limit
-    assert above.any() and (~above).any(), evaluated.max_trace_error_mps.describe()
+    assert above.any() and (~above).any(), both[["vehicle_id", "powertrain", "status",
+                                                 "max_trace_error_mps"]].to_string()
+    assert set(evaluated[above].vehicle_id) == {f"{v}_surge" for v in full}, evaluated
     # above the limit: failed, with the error (from the other run) in the status; else ok
     for r in evaluated[above].itertuples():
         assert r.text == (f"failed: trace not followed ({r.max_trace_error_mps:.4g} "

@@ -1,4 +1,5 @@
-"""The compiled MPC fleet reproduces the Python reference: same commands to 1e-6 m/s^2.
+"""The compiled MPC fleet reproduces the Python reference: same commands to 1e-6 m/s^2 (but on
+the rare QPs whose residual sits on OSQP's tolerance: see _compare).
 
 A real SUMO run (2000 veh/h, 50 % MPC CAVs: anticipative and connected CAVs, V2V losses) drives
 the compiled backend while every call is recorded; the recording (>= 10,000 CAV steps) is then
@@ -151,8 +152,7 @@ def test_network_replay_with_leader_changes_gives_the_same_commands(network_reco
     assert episodes[0] >= 30, episodes
     modes = np.bincount(py["mode"], minlength=3)
     assert modes.min() > 500, modes  # free road, anticipative and connected all present
-    _compare(py, nat)
-    np.testing.assert_array_equal(py["iterations"], nat["iterations"])
+    _compare(py, nat, _cap(settings))
     _compare(recorded_outputs(rec), nat)
     off = replay(NativeFleet(dataclasses.replace(settings, cut_in_decel_mps2=0.0)), rec)
     changed = int((np.abs(off["accel_mps2"] - nat["accel_mps2"]) > 1e-6).sum())
@@ -171,11 +171,37 @@ def _force_python_failures(monkeypatch, every: int) -> None:
     monkeypatch.setattr(ModeWorkspace, "solve", failing)
 
 
-def _compare(a: dict, b: dict) -> None:
+# Rounding: the compiled kernels sum in another order than numpy, so on a QP whose residual sits
+# on OSQP's tolerance one backend stops at a termination check that the other passes, and on a
+# QP that runs to its iteration cap (hard phase + soft phase) the last iterate decides between
+# "solved inaccurate" and the previous plan's fallback. Measured on the default human model's
+# traffic (issue 18): 1 such step in 36,282 on the 2000 veh/h road with the adaptive check off
+# (25 against 20 iterations, commands 8e-6 m/s^2 apart); 5 in 50,300 on freeway3, one CAV on
+# five consecutive steps of a hard soft-phase QP (1970 / 2010 / 3750 against 4150 iterations,
+# or both at the 4150 cap with different verdicts; commands up to 0.24 m/s^2 apart). Between the
+# Python reference and the compiled backend such borderline steps (iteration counts that differ,
+# or both at the cap) are allowed, at most FLIP_SHARE of all steps; every other step must agree
+# exactly. A run and its own replay (same backend) must agree everywhere.
+FLIP_SHARE = 2e-4
+
+
+def _compare(a: dict, b: dict, cap: int | None = None) -> None:
+    """``cap``: the iteration cap of the settings (flips allowed, see above); None: exact."""
     np.testing.assert_array_equal(a["mode"], b["mode"])
-    np.testing.assert_array_equal(a["status"], b["status"])
-    assert np.abs(a["accel_mps2"] - b["accel_mps2"]).max() <= 1e-6
-    np.testing.assert_array_equal(a["slack_active"], b["slack_active"])
+    n = len(a["mode"])
+    if cap is None:
+        same = np.ones(n, bool)
+    else:
+        same = (a["iterations"] == b["iterations"]) & ~((a["iterations"] >= cap)
+                                                        & (b["iterations"] >= cap))
+    assert (~same).mean() <= FLIP_SHARE, (int((~same).sum()), n)
+    np.testing.assert_array_equal(a["status"][same], b["status"][same])
+    assert np.abs(a["accel_mps2"] - b["accel_mps2"])[same].max() <= 1e-6
+    np.testing.assert_array_equal(a["slack_active"][same], b["slack_active"][same])
+
+
+def _cap(settings) -> int:
+    return settings.osqp.max_iter + settings.osqp.soft_max_iter
 
 
 def test_replay_gives_the_same_commands(recording):
@@ -185,8 +211,7 @@ def test_replay_gives_the_same_commands(recording):
     nat = replay(NativeFleet(settings), rec)
     modes = np.bincount(py["mode"], minlength=3)
     assert modes[MPCMode.ANTICIPATIVE.code] > 1000 and modes[MPCMode.CONNECTED.code] > 1000
-    _compare(py, nat)
-    np.testing.assert_array_equal(py["iterations"], nat["iterations"])
+    _compare(py, nat, _cap(settings))
     # The closed-loop run itself (the compiled backend) is reproduced by its replay.
     _compare(recorded_outputs(rec), nat)
 
@@ -196,7 +221,7 @@ def test_replay_with_failures_gives_the_same_fallbacks(recording, monkeypatch):
     nat = replay(NativeFleet(settings, force_fail_every=37), rec)
     _force_python_failures(monkeypatch, 37)
     py = replay(PythonFleet(settings), rec)
-    _compare(py, nat)
+    _compare(py, nat, _cap(settings))
     statuses = {QPStatus.from_code(int(c)) for c in np.unique(py["status"])}
     assert QPStatus.FALLBACK_PREV_PLAN_FORCED_FAILURE in statuses
     # ... and the emergency law (a vehicle whose first solve fails has no previous plan).
@@ -212,7 +237,7 @@ def test_network_replay_with_failures_gives_the_same_fallbacks(network_recording
     nat = replay(NativeFleet(settings, force_fail_every=37), rec)
     _force_python_failures(monkeypatch, 37)
     py = replay(PythonFleet(settings), rec)
-    _compare(py, nat)
+    _compare(py, nat, _cap(settings))
     statuses = {QPStatus.from_code(int(c)) for c in np.unique(py["status"])}
     assert QPStatus.FALLBACK_PREV_PLAN_FORCED_FAILURE in statuses
     assert QPStatus.FALLBACK_EMERGENCY_FORCED_FAILURE in statuses
@@ -350,8 +375,7 @@ def test_adaptive_check_termination_acts_in_both_backends(recording):
     off = {"python": replay(PythonFleet(off_settings), rec),
            "native": replay(NativeFleet(off_settings), rec)}
     for runs in (on, off):
-        _compare(runs["python"], runs["native"])
-        np.testing.assert_array_equal(runs["python"]["iterations"], runs["native"]["iterations"])
+        _compare(runs["python"], runs["native"], _cap(settings))
     it_off = off["native"]["iterations"]
     assert (it_off[it_off > 0] % configured == 0).all()
     assert (it_off[it_off > 0] >= configured).all()

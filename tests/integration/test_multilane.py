@@ -210,9 +210,10 @@ def test_freeway3_humans_do_not_rear_end_in_the_merge_queue():
     # All-human freeway3 at its top flow, a window where, with SUMO's W99 and the single-lane
     # study's 0.8 s decision interval, a driver rear-ended its leader in the merge queue (seed
     # 5: main_1 lane 1 at t = 333.5 s, 2.0 m/s into 0.2 m/s). The compiled human model (issue
-    # 18, humans.model = w99) drives here untuned, with SUMO's lane changes and its own longitudinal control.
-    wf = load_workflow(ROOT / "workflows" / "freeway3.toml",
-                       ["study.duration_s=200", "humans.model=w99"])
+    # 18, humans.model = w99, the default) drives here untuned, with SUMO's lane changes and its
+    # own longitudinal control.
+    wf = load_workflow(ROOT / "workflows" / "freeway3.toml", ["study.duration_s=200"])
+    assert wf.humans.model == "w99"
     run = run_scenario(wf, scn.Scenario(max(wf.study.flows_vph), 0.0, 5, "none",
                                         wf.cav.max_speed_mps))
     traj = run.trajectory.to_pandas()
@@ -226,8 +227,8 @@ def test_freeway3_humans_do_not_rear_end_in_the_merge_queue():
 
 def test_humans_merge_from_an_on_ramp_without_collisions(tmp_path):
     # A two-lane road with an on-ramp written as a user would (test-written network, flows in
-    # the route file, every workflow key at its default but the human model): issue 18's
-    # compiled human model, untuned for merges, over a short all-human window at 3600 veh/h
+    # the route file, every workflow key at its default): issue 18's compiled human model (the
+    # default), untuned for merges, over a short all-human window at 3600 veh/h
     # (2900 on the mainline, 700 from the ramp) that queues at the merge.
     net = on_ramp_net(tmp_path / "r.net.xml")
     rou = routes(tmp_path / "r.rou.xml", """\
@@ -243,7 +244,8 @@ duration_s = 120
 network = "{net}"
 routes = ["{rou}"]
 """)
-    wf = load_workflow(w, ["humans.model=w99"])
+    wf = load_workflow(w, [])
+    assert wf.humans.model == "w99"
     run = run_scenario(wf, scn.Scenario(3600.0, 0.0, 1, "none", wf.cav.max_speed_mps))
     traj = run.trajectory.to_pandas()
     ramp = traj[traj["vehicle_id"].isin(traj.loc[traj["edge_id"] == "ramp", "vehicle_id"])]

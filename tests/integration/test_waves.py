@@ -1,16 +1,26 @@
-"""Stop-and-go waves in real SUMO (libsumo): a dense platoon behind one braking leader.
+"""Stop-and-go waves in real SUMO (libsumo).
 
-The new human model (humans.model = "w99") must let the disturbance grow down the platoon and
-travel upstream at an empirical stop-and-go speed (10-25 km/h, pipeline.traffic.metrics);
-SUMO's own W99 (humans.model = "sumo-w99", the model before issue 18) does not."""
+The stream: the default human model (humans.model = "w99") forms, from nothing but traffic at
+2000 veh/h, slow regions spanning 400 m that travel upstream at an empirical stop-and-go speed
+(10-25 km/h, pipeline.traffic.metrics, the scenario table's wave rule); SUMO's own W99
+(humans.model = "sumo-w99", the model before issue 18) forms none.
+
+The platoon behind one braking leader tests the start-up rule: at own-speed share 1 (the model
+before the calibration) the disturbance grows down the platoon to stop-and-go, and the
+stopped drivers move off one start-up delay after their leader, so the line where they start
+again moves upstream at an empirical speed. At the calibrated default (share 0.5) this single
+disturbance grows only from 10.1 to 11-13 m/s over 40 drivers and stops nobody
+(docs/calibration.md, "Result"): its waves need the stream's heterogeneity near capacity."""
 
 import numpy as np
 import pytest
 
 from pipeline.workflow import load_workflow
 from pipeline.traffic import scenario as scn
-from pipeline.traffic.metrics import WAVE_UPSTREAM_KMH
+from pipeline.traffic.metrics import WAVE_MIN_SPAN_M, WAVE_UPSTREAM_KMH, congested_regions, \
+    speed_cells
 from pipeline.traffic.commanded import HumanLoop
+from pipeline.traffic.sim import run_scenario
 
 pytestmark = pytest.mark.integration
 
@@ -19,13 +29,19 @@ SEED = 1
 N = 40
 V0 = 22.0
 HEADWAY_S = 1.3
+LEAD_MIN_MPS = 12.0  # the leader's braking floor
+# The w99 model before the calibration (own speed seen as late as the gap, 0.65-1.05 s), for
+# the platoon's start-up test.
+W99_SHARE_1 = ["humans.own_speed_delay_share=1.0", "humans.reaction_min_s=0.65",
+               "humans.reaction_max_s=1.05"]
 
 
-def _platoon(tmp_path, model: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _platoon(tmp_path, model: str, overrides: list[str] = ()
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(time_s, position_m [steps x vehicles], speed_mps) of the platoon, leader first."""
     import libsumo as traci
 
-    wf = load_workflow(None, [f"humans.model={model}"])
+    wf = load_workflow(None, [f"humans.model={model}", *overrides])
     h, veh = wf.humans, wf.vehicle
     length = 9000.0
     net = tmp_path / "road.net.xml"
@@ -65,8 +81,8 @@ def _platoon(tmp_path, model: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             x = np.array([veh_api.getLanePosition(v) for v in ids])
             v = np.array([veh_api.getSpeed(v) for v in ids])
             a = np.array([veh_api.getAcceleration(v) for v in ids])
-            # the leader: brakes at 2 m/s^2 from 22 to 12 m/s at t = 10 s, holds 4 s, recovers
-            a_lead = -2.0 if 10.0 <= t and v[0] > 12.0 and t < 20.0 else (
+            # the leader: brakes at 2 m/s^2 from V0 towards LEAD_MIN_MPS at t = 10 s until t = 20 s, recovers
+            a_lead = -2.0 if 10.0 <= t and v[0] > LEAD_MIN_MPS and t < 20.0 else (
                 1.0 if t > 19.0 and v[0] < V0 else 0.0)
             veh_api.setAcceleration(ids[0], a_lead, wf.road.step_s)
             if loop is not None:
@@ -103,7 +119,7 @@ def _disturbance(ts, xs, vs):
 
 @pytest.fixture(scope="module")
 def w99_platoon(tmp_path_factory):
-    return _platoon(tmp_path_factory.mktemp("w99"), "w99")
+    return _platoon(tmp_path_factory.mktemp("w99"), "w99", W99_SHARE_1)
 
 
 def _front_speed_kmh(ts, xs, vs) -> float:
@@ -113,7 +129,7 @@ def _front_speed_kmh(ts, xs, vs) -> float:
     return -np.polyfit(t_go[ok], x_go[ok], 1)[0] * 3.6
 
 
-def test_new_model_disturbance_grows_to_stop_and_go_travelling_upstream(w99_platoon):
+def test_share_1_disturbance_grows_to_stop_and_go_travelling_upstream(w99_platoon):
     ts, xs, vs = w99_platoon
     drop, t_go, x_go = _disturbance(ts, xs, vs)
     # The leader slows by 10 m/s; the disturbance grows down the platoon until its last ten
@@ -123,7 +139,7 @@ def test_new_model_disturbance_grows_to_stop_and_go_travelling_upstream(w99_plat
     assert _front_speed_kmh(ts, xs, vs) > 0.0
 
 
-def test_new_model_jam_front_travels_at_an_empirical_speed(w99_platoon):
+def test_share_1_jam_front_travels_at_an_empirical_speed(w99_platoon):
     # The stopped drivers move off one start-up delay after their leader departed
     # (slow-to-start, docs/calibration.md "The jam's shape"), so the line where they start
     # again moves upstream at a measured stop-and-go speed. With the first version's rule
@@ -137,3 +153,34 @@ def test_sumo_w99_disturbance_does_not_grow_to_stop_and_go(tmp_path):
     ts, xs, vs = _platoon(tmp_path, "sumo-w99")
     drop, _, _ = _disturbance(ts, xs, vs)
     assert not (drop[-10:] > 0.9 * V0).any(), drop
+
+
+# The stream: the single-lane study road at 2000 veh/h, all-human, seed 1, 20 min measured. In
+# the 1 h calibration runs of seeds 1-6 the default model's first wave starts 360-1110 s into
+# the window (docs/calibration.md, "Result"), so the test does not hang on one seed's luck.
+STREAM_S = 1200
+
+
+def _stream_regions(model: str):
+    wf = load_workflow(None, [f"humans.model={model}", f"study.duration_s={STREAM_S}"])
+    run = run_scenario(wf, scn.Scenario(2000.0, 0.0, 1, "none", wf.cav.max_speed_mps))
+    assert run.collisions == 0
+    traj = run.trajectory.to_pandas()
+    x_in, x_out = wf.road.boundary_m, wf.road.length_m - wf.road.boundary_m
+    cells = speed_cells(traj, x_in, x_out, run.warmup_end_s, run.warmup_end_s + STREAM_S)
+    return [r for r in congested_regions(*cells) if r.span_m >= WAVE_MIN_SPAN_M]
+
+
+def test_default_model_stream_forms_waves_travelling_upstream():
+    wf = load_workflow(None, [])
+    assert wf.humans.model == "w99"  # the default, as a user gets it
+    big = _stream_regions("w99")
+    lo, hi = WAVE_UPSTREAM_KMH
+    waves = [r for r in big if lo <= r.upstream_speed_kmh <= hi]
+    assert waves, [(r.t_start_s, r.span_m, r.upstream_speed_kmh) for r in big]
+    # a stop-and-go wave lives for minutes and sweeps the road upstream, not one slow cell
+    assert max(r.duration_s for r in waves) >= 120.0
+
+
+def test_sumo_w99_stream_forms_no_slow_region():
+    assert _stream_regions("sumo-w99") == []

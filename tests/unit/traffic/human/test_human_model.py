@@ -80,14 +80,17 @@ def test_the_own_speed_is_seen_its_share_of_the_perception_delay_late(share, see
 
 @pytest.mark.parametrize("u", [0.0, 1.0])
 @pytest.mark.parametrize("reaction", [0.6, 1.0])
-def test_a_platoon_behind_an_emergency_braking_leader_does_not_collide(u, reaction):
-    # Worst-case draws (u = 0 / 1 in both random terms), the longest and shortest reaction,
+@pytest.mark.parametrize("share", [0.0, 0.5, 1.0])
+def test_a_platoon_behind_an_emergency_braking_leader_does_not_collide(u, reaction, share):
+    # Worst-case draws (u = 0 / 1 in both random terms), the longest and shortest reaction, the
+    # own speed seen at once, half the delay late (the default) or as late as the gap,
     # 20 followers at the shortest desired headway (0.8 s) closing in at +3 m/s, and a leader
     # that brakes at the emergency limit from 30 m/s to a stop. Integrated here (ballistic, as
     # SUMO does) from the returned accelerations: every gap stays above zero.
     n, dt = 21, WF.road.step_s
     emerg = WF.vehicle.emergency_decel_mps2
-    d = _drivers(n, cc1=0.8, vdes=33.0, reaction=reaction, start=1.8)
+    d = _drivers(n, cc1=0.8, vdes=33.0, reaction=reaction, start=1.8,
+                 own_speed_delay_share=share)
     v = np.full(n, 30.0)
     v[1:] += 3.0
     x = -np.arange(n) * (WF.vehicle.length_m + 0.8 * 30.0)  # front bumpers, leader first
