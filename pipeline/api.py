@@ -41,7 +41,7 @@ from pipeline.workflow import load_workflow
 from pipeline.energy import oneoff
 from pipeline.energy import stage as energy_stage
 from pipeline.energy.sources import traces_from_frame
-from pipeline import study
+from pipeline import remote, study
 
 __all__ = ["load_workflow", "run_traffic", "run_energy", "run_study", "evaluate_traces",
            "Workflow"]
@@ -57,8 +57,11 @@ def _wf(workflow: WorkflowLike, overrides=()) -> Workflow:
     return load_workflow(workflow, list(overrides))
 
 
-def _out(wf: Workflow, out: str | Path | None) -> Path:
-    return Path(out if out is not None else wf.study.out).expanduser()
+def _out(wf: Workflow, out: str | Path | None) -> Path | str:
+    """A local folder, or an fsspec URL (``s3://bucket/prefix``) run through its local mirror
+    (pipeline/remote.py; the paths returned are then the mirror's)."""
+    out = out if out is not None else wf.study.out
+    return str(out) if remote.is_url(str(out)) else Path(out).expanduser()
 
 
 @contextlib.contextmanager
@@ -88,8 +91,8 @@ def run_traffic(workflow: WorkflowLike = None, out: str | Path | None = None, *,
     """``pipeline run traffic``: every scenario through SUMO (normalised if the workflow says
     so); returns the scenario table (``schema.SCENARIO``) of the workflow's grid."""
     wf = _wf(workflow, overrides)
-    with _main_not_reimported():
-        return study.run_traffic_as_defined(wf, _out(wf, out), workers, progress, scheduler,
+    with _main_not_reimported(), remote.output(_out(wf, out)) as local:
+        return study.run_traffic_as_defined(wf, local, workers, progress, scheduler,
                                             rerun_stale)
 
 
@@ -100,8 +103,8 @@ def run_energy(workflow: WorkflowLike = None, out: str | Path | None = None, *,
     returns the fleet table (one row per scenario x powertrain; ``status`` says whether any
     vehicle could be evaluated)."""
     wf = _wf(workflow, overrides)
-    with _main_not_reimported():
-        return energy_stage.run_energy(wf, _out(wf, out), scheduler=scheduler, workers=workers,
+    with _main_not_reimported(), remote.output(_out(wf, out), create=False) as local:
+        return energy_stage.run_energy(wf, local, scheduler=scheduler, workers=workers,
                                        progress=progress, rerun_stale=rerun_stale)
 
 
@@ -110,8 +113,8 @@ def run_study(workflow: WorkflowLike = None, out: str | Path | None = None, *,
               scheduler: str | None = None, rerun_stale: bool = False) -> Path:
     """``pipeline run study``: traffic, energy and report; returns the report index path."""
     wf = _wf(workflow, overrides)
-    with _main_not_reimported():
-        return study.run_study(wf, _out(wf, out), scheduler=scheduler, workers=workers,
+    with _main_not_reimported(), remote.output(_out(wf, out)) as local:
+        return study.run_study(wf, local, scheduler=scheduler, workers=workers,
                                progress=progress, rerun_stale=rerun_stale)
 
 

@@ -13,7 +13,7 @@ import signal
 import sys
 from pathlib import Path
 
-from pipeline import catalog, cluster, progress as watch, store
+from pipeline import catalog, cluster, progress as watch, remote, store
 from pipeline.config import Workflow
 from pipeline.workflow import load_workflow
 from pipeline.errors import ConfigError
@@ -144,12 +144,13 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _load(args) -> tuple[Workflow, Path]:
+def _load(args) -> tuple[Workflow, Path | str]:
+    """The workflow and ``--out``: a local folder, or an fsspec URL (pipeline/remote.py)."""
     wf = load_workflow(args.workflow, args.overrides)
     out = args.out if args.out is not None else wf.study.out
     if not str(out).strip():
         raise InputError("--out: empty output folder name; give a folder, e.g. --out runs/x")
-    return wf, Path(out).expanduser()
+    return wf, (str(out) if remote.is_url(str(out)) else Path(out).expanduser())
 
 
 def _rows_outcome(out: Path, stage: str) -> int:
@@ -191,6 +192,14 @@ def _run(args) -> int:
     wf, out = _load(args)
     if args.scheduler:  # before anything is written; any service on the port, bounded
         cluster.probe(args.scheduler)
+    # A URL runs on its local mirror, synchronised with the remote (pipeline/remote.py); a
+    # local folder is used as it is.
+    create = args.stage != "energy" or bool(getattr(args, "trajectories", None))
+    with remote.output(out, create=create) as local:
+        return _run_in(args, wf, local)
+
+
+def _run_in(args, wf: Workflow, out: Path) -> int:
     progress = not args.quiet
     if args.stage == "traffic":
         from pipeline.study import run_traffic_as_defined
@@ -199,7 +208,8 @@ def _run(args) -> int:
                                        scheduler=args.scheduler, rerun_stale=args.rerun_stale)
         print(table[["scenario_id", "supported_flow_vph", "mean_travel_time_s",
                      "collisions"]].to_string(index=False))
-        print(f"wrote {catalog.trajectories.path(out)}/ and {catalog.scenarios.path(out)}")
+        print(remote.display(f"wrote {catalog.trajectories.path(out)}/ and "
+                             f"{catalog.scenarios.path(out)}"))
     elif args.stage == "energy":
         from pipeline.energy.stage import run_energy
 
@@ -208,13 +218,14 @@ def _run(args) -> int:
 
         fleet = run_energy(wf, out, scheduler=args.scheduler, workers=args.workers,
                            progress=progress, rerun_stale=args.rerun_stale)
-        print(f"wrote {catalog.energy.path(out)}/ and {catalog.fleet.path(out)} ({len(fleet)} rows)")
+        print(remote.display(f"wrote {catalog.energy.path(out)}/ and {catalog.fleet.path(out)} "
+                             f"({len(fleet)} rows)"))
     else:
         from pipeline.study import run_study
 
         index = run_study(wf, out, scheduler=args.scheduler, workers=args.workers,
                           progress=progress, rerun_stale=args.rerun_stale)
-        print(f"report: {index.with_suffix('.html')} (Markdown: {index.name})")
+        print(remote.display(f"report: {index.with_suffix('.html')} (Markdown: {index.name})"))
     return _rows_outcome(out, args.stage)
 
 
@@ -277,9 +288,15 @@ def _energy(args) -> int:
 
 
 def _plot(args) -> int:
+    if remote.is_url(args.out):
+        with remote.output(args.out, create=False) as local:
+            return _plot_in(args, local)
+    return _plot_in(args, Path(args.out))
+
+
+def _plot_in(args, out: Path) -> int:
     from pipeline.report.plots import speed_figure, time_space_figure, trajectory_figure
 
-    out = Path(args.out)
     ids = args.scenario or catalog.trajectories.list_partitions(out)
     if not ids:
         raise ConfigError(f"{out}: no trajectories found (run `pipeline run traffic` first)")
@@ -291,7 +308,7 @@ def _plot(args) -> int:
         a = time_space_figure(out, sid, plots / f"{sid}_timespace.png", args.window_s)
         b = speed_figure(out, sid, plots / f"{sid}_speed.png", args.window_s)
         c = trajectory_figure(out, sid, plots / f"{sid}_trajectories.png", args.window_s)
-        print(f"{a}\n{b}\n{c}")
+        print(remote.display(f"{a}\n{b}\n{c}"))
     return 0
 
 
@@ -330,20 +347,23 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "energy":
             return _energy(args)
         if args.cmd == "export":
-            out = store.resolve_out(args.out, create=False)
-            with store.output_lock(out):
-                print(export_fcd(out, args.scenario, Path(args.dest) if args.dest else None))
+            with remote.output(args.out, create=False) as local:
+                out = store.resolve_out(local, create=False)
+                with store.output_lock(out):
+                    dest = export_fcd(out, args.scenario, Path(args.dest) if args.dest else None)
+                    print(remote.display(str(dest)))
             return ExitCode.OK
         if args.cmd == "report":
             from pipeline.report.report import write_report
             from pipeline.study import record_report
 
-            out = store.resolve_out(args.out, create=False)
-            with store.output_lock(out):
-                _check_report_inputs(out)
-                index = write_report(out)
-                record_report(out)
-                print(f"{index.with_suffix('.html')} (Markdown: {index.name})")
+            with remote.output(args.out, create=False) as local:
+                out = store.resolve_out(local, create=False)
+                with store.output_lock(out):
+                    _check_report_inputs(out)
+                    index = write_report(out)
+                    record_report(out)
+                    print(remote.display(f"{index.with_suffix('.html')} (Markdown: {index.name})"))
             return ExitCode.OK
     except KeyboardInterrupt:
         print("\ninterrupted: finished work is kept; run the same command again to resume",
@@ -362,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _report_error(e: BaseException, debug: bool) -> int:
     first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    first = remote.display(first)  # a remote --out is named by its URL, not its mirror
     if isinstance(e, PipelineError):
         print(f"error: {first}", file=sys.stderr)
         return e.exit_code

@@ -149,3 +149,38 @@ def check_fence(path: Path) -> None:
     if not lock_holder_is(root, token):
         raise FencedError(f"{root}: the run that started this process no longer holds the "
                           f"folder's lock; {Path(path).name} not written")
+
+
+# ---- watchers: who else must know of a write (an output folder mirrored elsewhere) --------
+# ``--out s3://...`` runs on a local working mirror of the remote folder (pipeline.remote);
+# the mirror's watcher copies every dataset file to the remote as soon as it is complete.
+# A local --out has no watcher: each call below is one test of an empty list.
+
+_WATCHERS: list = []  # objects with written(path), linked(src, dst), moved(src, dst)
+
+
+def watch(watcher) -> None:
+    _WATCHERS.append(watcher)
+
+
+def unwatch(watcher) -> None:
+    if watcher in _WATCHERS:
+        _WATCHERS.remove(watcher)
+
+
+def notify_written(path: Path) -> None:
+    """``path`` was just renamed into place, complete."""
+    for w in _WATCHERS:
+        w.written(Path(path))
+
+
+def notify_linked(src: Path, dst: Path) -> None:
+    """``dst`` now holds ``src``'s bytes (a hard link or a copy)."""
+    for w in _WATCHERS:
+        w.linked(Path(src), Path(dst))
+
+
+def notify_moved(src: Path, dst: Path) -> None:
+    """``src`` was moved to ``dst`` (a damaged file into quarantine)."""
+    for w in _WATCHERS:
+        w.moved(Path(src), Path(dst))

@@ -41,7 +41,8 @@ from pipeline.provenance import METADATA_KEY, Fingerprint, file_sha256
 # The output folder's lock and write fence live in pipeline.outdir; the stages reach them, as
 # every other dataset operation, through this module.
 from pipeline.outdir import (FencedError, check_fence, fence, lock_holder_is,  # noqa: F401
-                             lock_token, output_lock, resolve_out)
+                             lock_token, notify_linked, notify_moved, notify_written,
+                             output_lock, resolve_out)
 
 PART_NAME = "part-0.parquet"
 
@@ -102,6 +103,7 @@ def write_table_atomic(table: pa.Table, path: Path,
     finally:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
+    notify_written(path)
 
 
 def write_partition(root: Path, dataset: str, scenario_id: str, table: pa.Table,
@@ -142,6 +144,7 @@ def link_or_copy(src: Path, dst: Path) -> str:
     finally:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
+    notify_linked(src, dst)
     return how
 
 
@@ -202,6 +205,7 @@ def quarantine(path: Path, root: Path | None = None) -> Path:
     dest = Path(root) / QUARANTINE / f"{rel}.{time.strftime('%Y%m%dT%H%M%S')}"
     dest.parent.mkdir(parents=True, exist_ok=True)
     shutil.move(str(path), dest)
+    notify_moved(path, dest)
     return dest
 
 
@@ -351,6 +355,7 @@ def write_json_atomic(obj: Any, path: Path, indent: int | None = 2) -> None:
     finally:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
+    notify_written(path)
 
 
 def write_text_atomic(text: str, path: Path) -> None:
@@ -364,6 +369,7 @@ def write_text_atomic(text: str, path: Path) -> None:
     finally:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
+    notify_written(path)
 
 
 def read_json(path: Path) -> Any:

@@ -1,0 +1,530 @@
+"""``--out`` as an fsspec URL (``s3://bucket/prefix``, ``file:///abs/path``): a remote output
+folder, worked on through a local mirror.
+
+Every guarantee of an output folder rests on POSIX operations that object stores do not have:
+a rename that replaces a file atomically (partitions, the manifest), ``flock`` (the lock and
+the write fence), hard links (accepted normalisation trials). So a run does not work on the
+remote folder: it works on a local *mirror* of it, where today's code runs unchanged, and the
+mirror is kept equal to the remote:
+
+* **At start** (after taking the remote lock) the remote is listed. When it changed since this
+  mirror last saw it (another machine ran, an object was replaced or deleted, or the mirror is
+  new) the mirror is made equal to it: objects whose version (the ETag on S3; size, mtime and
+  inode on a file system) differs from the one recorded are downloaded, mirror files the remote
+  no longer has are deleted. So resume, staleness and every checksum check run on exactly the
+  remote's bytes. When the remote did not change, what the mirror holds beyond it (a run that
+  ended before its last upload) is uploaded instead.
+* **During the run** every dataset file is uploaded as soon as its local atomic write is
+  complete (pipeline.outdir's watchers: ``store`` notifies each write, link and quarantine), in
+  the order written, so the manifest is never uploaded before the files it names. An object
+  PUT is atomic (a reader sees the old object or the new one, never half of one); on a
+  backend without atomic PUTs (a file system through ``file://``) the upload goes to a
+  temporary name and is renamed. A quarantined file is moved on the remote too.
+* **At the end** (every exit path but SIGKILL) whatever else changed in the mirror (the report,
+  plots, files deleted by a rollback) is uploaded or deleted, the manifest last.
+
+The lock: the remote gets a lock object (``.lock``, JSON: token, host, pid, heartbeat) created
+with a conditional PUT (``If-None-Match``; exclusive create on a file system), refreshed every
+``HEARTBEAT_S``. A second run stops with ``LockedError``; a lock whose holder is a dead process
+on this host, or whose heartbeat is older than ``STALE_S``, is taken over (with a warning).
+A run that finds its lock taken over uploads nothing more (the remote counterpart of the
+write fence). This is advisory where the local lock is not: see docs/howto/remote-output.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import socket
+import sys
+import threading
+import time
+import uuid
+from contextlib import contextmanager, nullcontext
+from pathlib import Path
+from typing import Iterator
+
+from pipeline import outdir
+from pipeline.errors import InputError, LockedError, PipelineError
+from pipeline.paths import CACHE_ROOT, DIST_NAME
+
+#: ``scheme://`` at the start of ``--out``: a URL. A plain path never goes through fsspec.
+_URL_RE = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
+#: Schemes whose package is one of this project's extras (pyproject.toml).
+EXTRAS = {"s3": "s3", "s3a": "s3"}
+#: Object stores: a PUT makes the whole object appear at once (S3, GCS, Azure, memory).
+ATOMIC_PUT = {"s3", "s3a", "gs", "gcs", "abfs", "abfss", "az", "memory"}
+LOCK_NAME = ".lock"
+MANIFEST_NAME = "manifest.json"  # pipeline.catalog.manifest.relpath (catalog is above us)
+#: Seconds between lock refreshes, and the age after which a lock is a dead run's.
+HEARTBEAT_S = 60.0
+STALE_S = 600.0
+#: The mirrors of every URL (one folder each); PIPELINE_MIRROR_DIR moves them.
+MIRROR_ROOT = Path(os.environ.get("PIPELINE_MIRROR_DIR") or CACHE_ROOT / "mirrors")
+_TMP_RE = re.compile(r"^\..+\.[0-9a-f]{32}\.pipeline-tmp$")  # store.tmp_path's names
+
+#: Mirror folder -> URL, for messages (kept after the run: errors are printed after it).
+SHOWN: dict[str, str] = {}
+
+
+class RemoteError(PipelineError, OSError):
+    """The remote output could not be reached, read or written (exit 2: the output location)."""
+
+    exit_code = InputError.exit_code
+
+
+def is_url(out) -> bool:
+    return isinstance(out, str) and _URL_RE.match(out) is not None
+
+
+def display(text: str) -> str:
+    """``text`` with every mirror folder replaced by its URL (for messages)."""
+    for root, url in SHOWN.items():
+        text = text.replace(root, url)
+    return text
+
+
+def output(out, create: bool = True):
+    """A context giving the local folder to run on: ``out`` itself for a plain path (no
+    change, nothing of this module runs), the synchronised mirror for a URL."""
+    if not is_url(out):
+        return nullcontext(out)
+    return mirrored(str(out), create)
+
+
+def _filesystem(url: str):
+    import fsspec  # a dependency of dask
+
+    scheme = _URL_RE.match(url).group(1).lower()
+    try:
+        return fsspec.core.url_to_fs(url)
+    except ImportError as e:
+        hint = (f"pip install '{DIST_NAME}[{EXTRAS[scheme]}]'" if scheme in EXTRAS else
+                f"{e} (fsspec)")
+        raise InputError(f"--out {url}: the {scheme}:// scheme needs a package that is not "
+                         f"installed: {hint}") from None
+    except ValueError as e:
+        raise InputError(f"--out {url}: {e}; use a local folder or an fsspec URL such as "
+                         f"s3://bucket/prefix") from None
+
+
+def _version(info: dict) -> str:
+    """What changes whenever an object is rewritten: its ETag, else size, mtime and inode."""
+    for key in ("ETag", "etag", "md5Hash", "content_md5"):
+        if info.get(key):
+            return f"{key}:{info[key]}"
+    when = info.get("mtime") or info.get("LastModified") or info.get("created")
+    return json.dumps([info.get("size"), str(when), info.get("ino")])
+
+
+def _identity(st: os.stat_result) -> list:
+    # Files of the mirror are only ever replaced by a rename (a new inode) or moved: any new
+    # bytes change this.
+    return [st.st_size, st.st_mtime_ns, st.st_ino]
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:200]}" if text else type(e).__name__
+
+
+class Mirror:
+    """A remote output folder and its local mirror (module docstring). Use :func:`mirrored`."""
+
+    def __init__(self, url: str):
+        self.fs, self.path = _filesystem(url)
+        self.path = self.path.rstrip("/")
+        self.url = self.fs.unstrip_protocol(self.path)
+        protocols = self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,)
+        self.atomic_put = bool(set(protocols) & ATOMIC_PUT)
+        key = hashlib.sha256(self.url.encode()).hexdigest()[:20]
+        self.home = MIRROR_ROOT / key
+        self.root = self.home / "out"        # the output folder the stages run on
+        self.journal = self.home / "sync.jsonl"  # what was last seen / put on the remote
+        self.index: dict[str, dict] = {}
+        self.token = uuid.uuid4().hex
+        self.lost: str | None = None  # set when another run took the remote lock
+        self.uploads = self.downloads = self.deletes = 0
+        self._mutex = threading.RLock()
+        self._stop = threading.Event()
+        self._beat: threading.Thread | None = None
+
+    # -- remote names
+    def key(self, rel: str) -> str:
+        return f"{self.path}/{rel}"
+
+    def rel(self, local: Path) -> str | None:
+        """``local``'s path under the mirror, or None (outside it, or never synchronised)."""
+        try:
+            rel = Path(os.path.abspath(local)).relative_to(self.root_abs).as_posix()
+        except ValueError:
+            return None
+        return None if self._excluded(rel) else rel
+
+    @staticmethod
+    def _excluded(rel: str) -> bool:
+        return rel == LOCK_NAME or _TMP_RE.match(rel.rsplit("/", 1)[-1]) is not None
+
+    # -- opening and closing
+    def open(self, create: bool) -> None:
+        self.home.mkdir(parents=True, exist_ok=True)
+        (self.home / "url.txt").write_text(self.url + "\n")
+        self.root.mkdir(exist_ok=True)
+        self.root_abs = Path(os.path.abspath(self.root))
+        SHOWN[str(self.root)] = self.url
+        listing = self._list()
+        if not create and not listing:
+            raise InputError(f"{self.url}: no such output folder (run the traffic stage first)")
+        self._lock()
+        try:
+            self._start(self._list())  # listed again: nothing may change it now
+        except BaseException:
+            self._unlock()
+            raise
+        self._beat = threading.Thread(target=self._heartbeat, daemon=True,
+                                      name="pipeline-remote-lock")
+        self._beat.start()
+        outdir.watch(self)
+
+    def close(self, failed: bool) -> None:
+        outdir.unwatch(self)
+        try:
+            if self.lost is None:
+                self.push()
+        except PipelineError as e:
+            if not failed:
+                raise
+            print(f"warning: {self.url}: {e}", file=sys.stderr)  # do not hide the first error
+        finally:
+            self._stop.set()
+            self._unlock()
+
+    def _list(self) -> dict[str, str]:
+        """``{path under the folder: version}`` of every remote object (lock, temporaries
+        aside). ``RemoteError`` when the location cannot be listed."""
+        try:
+            self.fs.invalidate_cache()
+            found = self.fs.find(self.path, detail=True, withdirs=False)
+        except FileNotFoundError as e:  # e.g. the bucket does not exist
+            raise RemoteError(f"{self.url}: {_first_line(e)}; create it first or choose another "
+                              f"--out") from None
+        except Exception as e:  # noqa: BLE001 - network, credentials, endpoint
+            raise RemoteError(f"{self.url}: cannot list the output location ({_first_line(e)}); "
+                              f"check the URL, the credentials and the endpoint "
+                              f"(AWS_ENDPOINT_URL for an S3-compatible store)") from None
+        out = {}
+        prefix = self.path + "/"
+        for name, info in found.items():
+            name = name.rstrip("/")
+            if not name.startswith(prefix) or info.get("type") == "directory":
+                continue
+            rel = name[len(prefix):]
+            if not self._excluded(rel):
+                out[rel] = _version(info)
+        return out
+
+    # -- the lock object
+    def _lock_record(self) -> bytes:
+        return json.dumps({"token": self.token, "host": socket.gethostname(),
+                           "pid": os.getpid(), "heartbeat": time.time()}).encode()
+
+    def _read_lock(self) -> dict | None:
+        try:
+            return json.loads(self.fs.cat_file(self.key(LOCK_NAME)))
+        except FileNotFoundError:
+            return None
+        except ValueError:
+            return {}  # not ours to read: treated as held by an unknown run
+
+    def _create_lock(self) -> bool:
+        """Create the lock object if absent (False: it exists)."""
+        try:
+            with self.fs.open(self.key(LOCK_NAME), "xb") as f:
+                f.write(self._lock_record())
+            return True
+        except FileExistsError:
+            return False
+        except (NotImplementedError, ValueError, TypeError):
+            # No exclusive create on this backend: check, write, read back (a race between
+            # two starts within one round trip is possible: documented).
+            if self.fs.exists(self.key(LOCK_NAME)):
+                return False
+            self.fs.pipe_file(self.key(LOCK_NAME), self._lock_record())
+            return (self._read_lock() or {}).get("token") == self.token
+
+    def _lock(self) -> None:
+        try:
+            if not self.atomic_put:  # a file system: the folder must exist for the lock file
+                self.fs.makedirs(self.path, exist_ok=True)
+            if self._create_lock():
+                return
+            held = self._read_lock()
+            if held is None and self._create_lock():  # released in between
+                return
+            held = held or {}
+            why = self._stale(held)
+            if why is None:
+                age = time.time() - float(held.get("heartbeat", 0) or 0)
+                raise LockedError(
+                    f"{self.url}: in use by another run (pid {held.get('pid', '?')} on "
+                    f"{held.get('host', '?')}, lock refreshed {age:.0f} s ago); wait for it to "
+                    f"finish, or if that run is dead delete {self.key(LOCK_NAME)} (taken over "
+                    f"by itself after {STALE_S:.0f} s)")
+            print(f"warning: {self.url}: taking over the lock of a dead run ({why})",
+                  file=sys.stderr)
+            self.fs.rm_file(self.key(LOCK_NAME))
+            if not self._create_lock():
+                raise LockedError(f"{self.url}: another run took the lock just now; wait for "
+                                  f"it to finish or choose another --out")
+        except (LockedError, InputError):
+            raise
+        except PermissionError as e:
+            raise RemoteError(f"{self.url}: not writable ({_first_line(e)}); check the "
+                              f"credentials or choose another --out") from None
+        except Exception as e:  # noqa: BLE001
+            raise RemoteError(f"{self.url}: cannot write the output location "
+                              f"({_first_line(e)}); check the URL, the credentials and the "
+                              f"endpoint, or choose another --out") from None
+
+    @staticmethod
+    def _stale(held: dict) -> str | None:
+        """Why a lock record is a dead run's, or None when its run may be alive."""
+        age = time.time() - float(held.get("heartbeat", 0) or 0)
+        if held.get("host") == socket.gethostname() and isinstance(held.get("pid"), int):
+            try:
+                os.kill(held["pid"], 0)
+            except ProcessLookupError:
+                return f"pid {held['pid']} on this host has ended"
+            except PermissionError:
+                pass
+        if held and age > STALE_S:
+            return f"pid {held.get('pid', '?')} on {held.get('host', '?')}, no refresh for {age:.0f} s"
+        return None
+
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            try:
+                held = self._read_lock()
+                if (held or {}).get("token") != self.token:
+                    self.lost = f"pid {(held or {}).get('pid', '?')} on {(held or {}).get('host', '?')}"
+                    return
+                self.fs.pipe_file(self.key(LOCK_NAME), self._lock_record())
+            except Exception:  # noqa: BLE001 - a missed refresh; the next one may work
+                pass
+
+    def _unlock(self) -> None:
+        try:
+            if (self._read_lock() or {}).get("token") == self.token:
+                self.fs.rm_file(self.key(LOCK_NAME))
+        except Exception as e:  # noqa: BLE001
+            print(f"warning: {self.url}: could not remove the lock object ({_first_line(e)}); "
+                  f"the next run takes it over after {STALE_S:.0f} s", file=sys.stderr)
+
+    # -- the journal: per file, the remote version and the mirror file last synchronised
+    def _read_journal(self) -> None:
+        self.index = {}
+        if not self.journal.exists():
+            return
+        for line in self.journal.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue  # a line cut by a crash: that file is compared again
+            if rec.get("remote") is None:
+                self.index.pop(rec["rel"], None)
+            else:
+                self.index[rec["rel"]] = rec
+
+    def _record(self, rel: str, remote: str | None, local: list | None) -> None:
+        rec = {"rel": rel, "remote": remote, "local": local}
+        if remote is None:
+            self.index.pop(rel, None)
+        else:
+            self.index[rel] = rec
+        with open(self.journal, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def _compact(self) -> None:
+        tmp = self.journal.with_name(f".{self.journal.name}.{uuid.uuid4().hex}")
+        tmp.write_text("".join(json.dumps(r) + "\n" for _, r in sorted(self.index.items())))
+        os.replace(tmp, self.journal)
+
+    # -- synchronisation
+    def _scan(self) -> dict[str, list]:
+        out = {}
+        for d, dirs, files in os.walk(self.root):
+            for name in files:
+                p = Path(d) / name
+                rel = p.relative_to(self.root).as_posix()
+                if not self._excluded(rel):
+                    out[rel] = _identity(p.stat())
+        return out
+
+    def _start(self, listing: dict[str, str]) -> None:
+        self._read_journal()
+        changed = (any(self.index.get(rel, {}).get("remote") != v for rel, v in listing.items())
+                   or any(rel not in listing for rel in self.index))
+        if changed:
+            self.pull(listing)
+        else:
+            self.push()  # the remote is as we left it: what the mirror holds beyond it is ours
+        self._compact()
+
+    def pull(self, listing: dict[str, str]) -> None:
+        """Make the mirror equal to the remote (listing: ``{rel: version}``)."""
+        local = self._scan()
+        for rel, version in sorted(listing.items()):
+            rec = self.index.get(rel)
+            if rec and rec["remote"] == version and local.get(rel) == rec["local"]:
+                continue
+            dest = self.root / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex}.pipeline-tmp")
+            try:
+                self.fs.get_file(self.key(rel), str(tmp))
+                os.replace(tmp, dest)
+            except Exception as e:  # noqa: BLE001
+                raise RemoteError(f"{self.url}: cannot download {rel} ({_first_line(e)})") from None
+            finally:
+                tmp.unlink(missing_ok=True)
+            self.downloads += 1
+            self._record(rel, version, _identity(dest.stat()))
+        for rel in sorted(set(local) - set(listing)):  # not on the remote: not the folder's
+            (self.root / rel).unlink(missing_ok=True)
+            self.index.pop(rel, None)
+
+    def push(self) -> None:
+        """Upload what changed in the mirror since it was last synchronised, delete on the
+        remote what the mirror no longer holds; the manifest last."""
+        with self._mutex:
+            local = self._scan()
+            todo = [rel for rel, ident in local.items()
+                    if (self.index.get(rel) or {}).get("local") != ident]
+            for rel in sorted(todo, key=lambda r: (r == MANIFEST_NAME, r)):
+                if rel != MANIFEST_NAME:
+                    self._put(rel)
+            for rel in sorted(set(self.index) - set(local)):
+                self._delete(rel)
+            if MANIFEST_NAME in todo:
+                self._put(MANIFEST_NAME)
+
+    def _check_held(self) -> None:
+        if self.lost is not None:
+            raise RemoteError(f"{self.url}: another run ({self.lost}) took over the lock; this "
+                              f"run uploads nothing more (what it finished is in its mirror, "
+                              f"{self.root})")
+
+    def _put(self, rel: str, copy_of: str | None = None) -> None:
+        self._check_held()
+        local = self.root / rel
+        try:
+            ident = _identity(local.stat())
+        except FileNotFoundError:
+            return  # moved or replaced since: its successor is uploaded by its own event
+        key = self.key(rel)
+        try:
+            # The same bytes already on the remote (a link, a quarantine): a server-side copy.
+            if self.atomic_put:
+                if copy_of is not None:
+                    self.fs.copy(self.key(copy_of), key)
+                else:
+                    self.fs.put_file(str(local), key)
+            else:  # write elsewhere, then rename: never a half-written file at ``key``
+                parent = key.rsplit("/", 1)[0]
+                self.fs.makedirs(parent, exist_ok=True)
+                tmp = f"{parent}/.{rel.rsplit('/', 1)[-1]}.{uuid.uuid4().hex}.pipeline-tmp"
+                if copy_of is not None:
+                    self.fs.copy(self.key(copy_of), tmp)
+                else:
+                    self.fs.put_file(str(local), tmp)
+                self.fs.mv(tmp, key)
+            self.fs.invalidate_cache(key)
+            version = _version(self.fs.info(key))
+        except Exception as e:  # noqa: BLE001
+            raise RemoteError(f"{self.url}: cannot upload {rel} ({_first_line(e)}); what is "
+                              f"finished stays in the mirror {self.root} and is uploaded by "
+                              f"the next run") from None
+        self.uploads += 1
+        self._record(rel, version, ident)
+
+    def _delete(self, rel: str) -> None:
+        self._check_held()
+        try:
+            self.fs.rm_file(self.key(rel))
+        except FileNotFoundError:
+            pass
+        except Exception as e:  # noqa: BLE001
+            raise RemoteError(f"{self.url}: cannot delete {rel} ({_first_line(e)})") from None
+        self.deletes += 1
+        self._record(rel, None, None)
+
+    # -- the watcher interface (pipeline.outdir): called by store after each write
+    def written(self, path: Path) -> None:
+        rel = self.rel(path)
+        if rel is not None:
+            with self._mutex:
+                self._put(rel)
+
+    def linked(self, src: Path, dst: Path) -> None:
+        rel, src_rel = self.rel(dst), self.rel(src)
+        if rel is None:
+            return
+        with self._mutex:
+            rec = self.index.get(src_rel) if src_rel else None
+            try:
+                same = rec is not None and rec["local"] == _identity(Path(dst).stat())
+            except FileNotFoundError:
+                same = False
+            self._put(rel, copy_of=src_rel if same else None)
+
+    def moved(self, src: Path, dst: Path) -> None:
+        src_rel, rel = self.rel(src), self.rel(dst)
+        with self._mutex:
+            if rel is not None:
+                rec = self.index.get(src_rel) if src_rel else None
+                try:  # moved within the mirror: the same inode, so the record still fits
+                    same = rec is not None and rec["local"] == _identity(Path(dst).stat())
+                except FileNotFoundError:
+                    same = False
+                self._put(rel, copy_of=src_rel if same else None)
+            if src_rel is not None and src_rel in self.index:
+                self._delete(src_rel)
+
+
+class _ShowURL(logging.Filter):
+    """Progress lines name the remote folder by its URL, not by its mirror."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if SHOWN:
+            record.msg, record.args = display(record.getMessage()), ()
+        return True
+
+
+_LOG_FILTER = _ShowURL()
+
+
+@contextmanager
+def mirrored(url: str, create: bool = True) -> Iterator[Path]:
+    """Run on the remote output ``url`` through its local mirror (module docstring): yields
+    the mirror folder. The local folder lock is held around it (a second run on this host
+    stops at once), the remote lock inside it."""
+    m = Mirror(url)
+    m.home.mkdir(parents=True, exist_ok=True)
+    m.root.mkdir(exist_ok=True)
+    SHOWN[str(m.root)] = m.url
+    log = logging.getLogger("pipeline")  # pipeline.progress's logger
+    log.addFilter(_LOG_FILTER)
+    try:
+        with outdir.output_lock(m.root):
+            m.open(create)
+            failed = True
+            try:
+                yield m.root
+                failed = False
+            finally:
+                m.close(failed)
+    finally:
+        log.removeFilter(_LOG_FILTER)
