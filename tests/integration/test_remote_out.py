@@ -1,0 +1,204 @@
+"""``--out s3://bucket/prefix`` against a real S3 HTTP API (moto's server; issue 23.2).
+
+The smoke workflow's all-human scenario (150 s, the shortest window every stage accepts) is
+run to S3 and to a local folder; the remote objects must equal the local files byte for byte
+(trajectories, energy, fleet) and carry the same fingerprints and checksums. Then: a resume
+from another machine (a new mirror) finds everything done and uploads nothing, a changed
+setting is refused as stale, a damaged object is caught by its checksum and moved to
+``quarantine/`` on the remote, and the errors of an unreachable or missing bucket.
+
+Everything is read back through S3 (s3fs), never from the run's mirror.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import socket
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline import remote, store
+from pipeline.cli import main
+from pipeline.errors import ExitCode
+
+pytestmark = pytest.mark.integration
+s3fs = pytest.importorskip("s3fs")
+moto_server = pytest.importorskip("moto.server")
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = str(ROOT / "workflows" / "smoke.toml")
+SID = "f1500_p000_s1_human"
+BASE = ["-w", SMOKE, "--set", "study.penetrations=[0.0]", "--set", "study.duration_s=150",
+        "--workers", "2", "-q"]
+URL = "s3://results/study-a"
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    """A moto S3 server on a free port, the environment pointing at it, one bucket."""
+    srv = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
+    srv.start()
+    host, port = srv.get_host_and_port()
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://{host}:{port}"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    fs = s3fs.S3FileSystem(skip_instance_cache=True)
+    fs.mkdir("results")
+    try:
+        yield fs
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        srv.stop()
+
+
+@pytest.fixture(autouse=True)
+def mirrors(tmp_path, monkeypatch):
+    monkeypatch.setattr(remote, "MIRROR_ROOT", tmp_path / "mirrors")
+    return tmp_path / "mirrors"
+
+
+def _run(argv, capsys) -> tuple[int, str]:
+    capsys.readouterr()
+    code = main(argv)
+    return int(code), capsys.readouterr().err
+
+
+def _objects(fs, url: str = URL) -> dict[str, str]:
+    """{key under the prefix: ETag} of every remote object."""
+    fs.invalidate_cache()
+    prefix = url.removeprefix("s3://") + "/"
+    return {k[len(prefix):]: v["ETag"] for k, v in fs.find(prefix, detail=True).items()}
+
+
+def _remote_digests(fs, dataset: str) -> dict[str, str]:
+    prefix = URL.removeprefix("s3://") + "/"
+    return {k[len(prefix):]: hashlib.sha256(fs.cat_file(k)).hexdigest()
+            for k in sorted(fs.find(prefix + dataset)) if k.endswith(".parquet")}
+
+
+def _local_digests(out: Path, dataset: str) -> dict[str, str]:
+    return {p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted((out / dataset).rglob("*.parquet"))}
+
+
+@pytest.fixture(scope="module")
+def runs(s3, tmp_path_factory):
+    """Traffic then energy to S3, each from a fresh mirror (two machines), and locally."""
+    base = tmp_path_factory.mktemp("remote-out")
+    local = base / "local"
+    saved = remote.MIRROR_ROOT
+    try:
+        for i, stage in enumerate(("traffic", "energy")):
+            remote.MIRROR_ROOT = base / f"machine-{i}"
+            assert main(["run", stage, *BASE, "--out", URL]) == ExitCode.OK, stage
+            assert main(["run", stage, *BASE, "--out", str(local)]) == ExitCode.OK, stage
+    finally:
+        remote.MIRROR_ROOT = saved
+    return local
+
+
+def test_s3_datasets_equal_a_local_run(s3, runs):
+    local = runs
+    for dataset in ("trajectories", "energy", "scenarios"):
+        a, b = _remote_digests(s3, dataset), _local_digests(local, dataset)
+        if dataset == "scenarios":  # wall_time_s differs from run to run: compare the rest
+            assert set(a) == set(b) and a
+            continue
+        assert a and a == b, dataset
+    fleet = s3.cat_file("results/study-a/fleet.parquet")
+    assert hashlib.sha256(fleet).digest() == \
+        hashlib.sha256((local / "fleet.parquet").read_bytes()).digest()
+    timing = ["wall_time_s"]
+    sa = pd.read_parquet(io.BytesIO(s3.cat_file("results/study-a/scenarios.parquet")))
+    pd.testing.assert_frame_equal(sa.drop(columns=timing),
+                                  pd.read_parquet(local / "scenarios.parquet").drop(columns=timing))
+    # the manifests record the same fingerprints and content digests
+    m_remote = json.loads(s3.cat_file("results/study-a/manifest.json"))
+    m_local = store.read_json(local / "manifest.json")
+    assert m_remote["partitions"] == m_local["partitions"]
+    assert {k: v for k, v in m_remote["checksums"].items() if not k.startswith("scenarios/")} \
+        == {k: v for k, v in m_local["checksums"].items() if not k.startswith("scenarios/")}
+    # every digest the manifest records is that of the object stored under its key
+    copy = local.parent / "object.bin"
+    for rel, digest in m_remote["checksums"].items():
+        copy.write_bytes(s3.cat_file(f"results/study-a/{rel}"))
+        assert store.content_digest(copy) == digest, rel
+    assert ".lock" not in _objects(s3)  # released
+    assert not [k for k in _objects(s3) if k.endswith(".pipeline-tmp")]
+
+
+def test_resume_from_another_machine_recomputes_and_uploads_nothing(s3, runs, capsys,
+                                                                   monkeypatch):
+    before = _objects(s3)
+    uploaded = []
+    put = remote.Mirror._put
+    monkeypatch.setattr(remote.Mirror, "_put", lambda self, rel, copy_of=None: (
+        uploaded.append(rel), put(self, rel, copy_of)))
+    code, err = _run(["run", "traffic", *BASE[:-1], "--out", URL], capsys)  # a new mirror
+    assert code == ExitCode.OK and "1 already done, 0 to run" in err, err
+    assert URL in err and "mirrors" not in err, err  # progress names the URL
+    code, err = _run(["run", "energy", *BASE[:-1], "--out", URL], capsys)
+    assert code == ExitCode.OK and "1 scenario(s) already done, skipped" in err, err
+    after = _objects(s3)
+    # the same objects, none duplicated; the stored datasets not even uploaded again (what a
+    # finished stage rewrites locally too is: the manifest, the tables rebuilt at stage end)
+    assert set(after) == set(before)
+    assert not [r for r in uploaded if r.startswith(("trajectories/", "energy/", "scenarios/"))]
+    assert set(uploaded) <= {"manifest.json", "scenarios.parquet", "fleet.parquet"}, uploaded
+
+
+def test_changed_setting_is_stale_and_writes_nothing(s3, runs, capsys):
+    before = _objects(s3)
+    argv = ["run", "traffic", *BASE, "--set", "road.step_s=0.2", "--out", URL]
+    code, err = _run(argv, capsys)
+    assert code == ExitCode.STALE and URL in err and "--rerun-stale" in err, err
+    assert _objects(s3) == before
+
+
+def test_damaged_object_is_caught_and_quarantined_on_the_remote(s3, runs, capsys):
+    from tests.integration.test_bad_inputs import _flip_middle
+
+    key = f"results/study-a/trajectories/scenario_id={SID}/part-0.parquet"
+    tmp = Path(runs).parent / "damaged.parquet"
+    tmp.write_bytes(s3.cat_file(key))
+    _flip_middle(tmp)
+    with pytest.raises(Exception):
+        pq.read_table(tmp, page_checksum_verification=True)  # really damaged
+    s3.put_file(str(tmp), key)  # another writer's bad PUT
+    code, err = _run(["run", "energy", *BASE, "--out", URL], capsys)
+    assert code == ExitCode.CORRUPT, err
+    assert f"{URL}/trajectories/scenario_id={SID}/part-0.parquet" in err and "quarantine" in err
+    objs = _objects(s3)
+    assert f"trajectories/scenario_id={SID}/part-0.parquet" not in objs
+    (moved,) = [k for k in objs if k.startswith(f"quarantine/trajectories/scenario_id={SID}/")]
+    assert hashlib.sha256(s3.cat_file(f"results/study-a/{moved}")).digest() == \
+        hashlib.sha256(tmp.read_bytes()).digest()  # the damaged bytes, kept for inspection
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_missing_bucket_and_unreachable_endpoint_fail_before_anything(s3, capsys, monkeypatch):
+    code, err = _run(["run", "traffic", *BASE, "--out", "s3://no-such-bucket/x"], capsys)
+    assert code == ExitCode.INPUT and err.count("\n") == 1, err
+    assert "s3://no-such-bucket/x" in err and "bucket does not exist" in err, err
+    monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{_closed_port()}")
+    monkeypatch.setenv("AWS_MAX_ATTEMPTS", "1")
+    s3fs.S3FileSystem.clear_instance_cache()  # fsspec keeps one instance per set of options
+    code, err = _run(["run", "traffic", *BASE, "--out", "s3://results/elsewhere"], capsys)
+    assert code == ExitCode.INPUT and err.count("\n") == 1, err
+    assert "s3://results/elsewhere: cannot list the output location" in err, err
