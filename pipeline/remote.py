@@ -23,12 +23,13 @@ mirror is kept equal to the remote:
 * **At the end** (every exit path but SIGKILL) whatever else changed in the mirror (the report,
   plots, files deleted by a rollback) is uploaded or deleted, the manifest last.
 
-The lock: the remote gets a lock object (``.lock``, JSON: token, host, pid, heartbeat) created
+The lock: a ``file://`` folder is locked with ``flock`` on its own ``.lock`` (the lock a
+plain-path run takes, so the two exclude each other). An object store gets a lock object (``.lock``, JSON: token, host, pid, heartbeat) created
 with a conditional PUT (``If-None-Match``; exclusive create on a file system), refreshed every
 ``HEARTBEAT_S``. A second run stops with ``LockedError``; a lock whose holder is a dead process
 on this host, or whose heartbeat is older than ``STALE_S``, is taken over (with a warning).
 A run that finds its lock taken over uploads nothing more (the remote counterpart of the
-write fence). This is advisory where the local lock is not: see docs/howto/remote-output.md.
+write fence). This is advisory where flock is not: see docs/howto/remote-output.md.
 """
 
 from __future__ import annotations
@@ -140,6 +141,10 @@ class Mirror:
         self.url = self.fs.unstrip_protocol(self.path)
         protocols = self.fs.protocol if isinstance(self.fs.protocol, tuple) else (self.fs.protocol,)
         self.atomic_put = bool(set(protocols) & ATOMIC_PUT)
+        # file://: a real folder, with flock: the very lock a plain-path run takes, so the
+        # two exclude each other (a lock object there would be the flock file's namesake).
+        self.posix = bool(set(protocols) & {"file", "local"})
+        self._flock = None
         key = hashlib.sha256(self.url.encode()).hexdigest()[:20]
         self.home = MIRROR_ROOT / key
         self.root = self.home / "out"        # the output folder the stages run on
@@ -184,9 +189,10 @@ class Mirror:
         except BaseException:
             self._unlock()
             raise
-        self._beat = threading.Thread(target=self._heartbeat, daemon=True,
-                                      name="pipeline-remote-lock")
-        self._beat.start()
+        if not self.posix:
+            self._beat = threading.Thread(target=self._heartbeat, daemon=True,
+                                          name="pipeline-remote-lock")
+            self._beat.start()
         outdir.watch(self)
 
     def close(self, failed: bool) -> None:
@@ -257,6 +263,12 @@ class Mirror:
 
     def _lock(self) -> None:
         try:
+            if self.posix:
+                Path(self.path).mkdir(parents=True, exist_ok=True)
+                lock = outdir.output_lock(Path(self.path))
+                lock.__enter__()  # LockedError, InputError (not writable) as for a local --out
+                self._flock = lock
+                return
             if not self.atomic_put:  # a file system: the folder must exist for the lock file
                 self.fs.makedirs(self.path, exist_ok=True)
             if self._create_lock():
@@ -316,6 +328,11 @@ class Mirror:
                 pass
 
     def _unlock(self) -> None:
+        if self.posix:
+            if self._flock is not None:
+                self._flock.__exit__(None, None, None)
+                self._flock = None
+            return
         try:
             if (self._read_lock() or {}).get("token") == self.token:
                 self.fs.rm_file(self.key(LOCK_NAME))

@@ -60,11 +60,11 @@ def test_every_write_reaches_the_remote_as_written(tmp_path):
         _write(out, "a")
         # uploaded at once (not at the end): a killed run loses at most the file in flight
         assert _files(rem) == _files(out)
-        assert (rem / ".lock").exists()  # the remote lock object, ours
-        assert json.loads((rem / ".lock").read_text())["pid"] == os.getpid()
+        # the folder's own flock, as a plain-path run takes it
+        assert (rem / ".lock").read_text().split()[0] == str(os.getpid())
         _write(out, "b")
         mirror = _files(out)
-    assert _files(rem) == mirror and not (rem / ".lock").exists()  # byte for byte
+    assert _files(rem) == mirror  # byte for byte
     assert set(mirror) == {"manifest.json", "trajectories/scenario_id=a/part-0.parquet",
                            "trajectories/scenario_id=b/part-0.parquet"}
     # no temporary left on the remote (uploads to a file system go through a rename)
@@ -162,21 +162,33 @@ def test_quarantine_and_link_happen_on_the_remote(tmp_path):
         assert q.read_bytes() == moved.read_bytes()
 
 
-def _lock(rem: Path, **held) -> None:
-    rem.mkdir(parents=True, exist_ok=True)
-    (rem / ".lock").write_text(json.dumps({"token": "x" * 32, **held}))
+# The lock object of an object store, on fsspec's in-process memory:// store (a file://
+# folder is locked with flock instead: the lock a plain-path run takes).
+
+def _mem(tmp_path) -> tuple[object, str]:
+    import fsspec
+
+    return fsspec.filesystem("memory"), f"/locks/{tmp_path.name}"
+
+
+def _lock(fs, path: str, **held) -> None:
+    fs.pipe_file(f"{path}/.lock", json.dumps({"token": "x" * 32, **held}).encode())
+
+
+def _held(fs, path: str) -> dict:
+    return json.loads(fs.cat_file(f"{path}/.lock"))
 
 
 def test_a_live_run_s_lock_object_stops_a_second_run(tmp_path, capsys):
-    rem = tmp_path / "remote"
-    _lock(rem, host="node-7", pid=4242, heartbeat=time.time() - 5)
+    fs, path = _mem(tmp_path)
+    _lock(fs, path, host="node-7", pid=4242, heartbeat=time.time() - 5)
     with pytest.raises(LockedError, match=r"in use by another run \(pid 4242 on node-7"):
-        with remote.mirrored(f"file://{rem}"):
+        with remote.mirrored(f"memory://{path}"):
             pass
-    assert json.loads((rem / ".lock").read_text())["host"] == "node-7"  # left alone
-    code = main(["run", "traffic", "-w", SMOKE, "--out", f"file://{rem}", "-q"])
+    assert _held(fs, path)["host"] == "node-7"  # left alone
+    code = main(["run", "traffic", "-w", SMOKE, "--out", f"memory://{path}", "-q"])
     err = capsys.readouterr().err
-    assert code == ExitCode.LOCKED and f"file://{rem}" in err and "mirrors" not in err, err
+    assert code == ExitCode.LOCKED and f"memory://{path}" in err and "mirrors" not in err, err
 
 
 @pytest.mark.parametrize("held", [
@@ -184,34 +196,55 @@ def test_a_live_run_s_lock_object_stops_a_second_run(tmp_path, capsys):
     {"host": socket.gethostname(), "pid": None, "heartbeat": time.time()},  # pid set below
 ])
 def test_a_dead_run_s_lock_object_is_taken_over(tmp_path, capsys, held):
-    rem = tmp_path / "remote"
+    fs, path = _mem(tmp_path)
     if held["pid"] is None:  # a process of this host that has ended
         p = subprocess.Popen([sys.executable, "-c", "pass"])
         p.wait()
         held = {**held, "pid": p.pid}
-    _lock(rem, **held)
-    with remote.mirrored(f"file://{rem}"):
-        assert json.loads((rem / ".lock").read_text())["pid"] == os.getpid()
+    _lock(fs, path, **held)
+    with remote.mirrored(f"memory://{path}") as out:
+        assert _held(fs, path)["pid"] == os.getpid()
+        _write(out, "a")
     assert "taking over the lock of a dead run" in capsys.readouterr().err
-    assert not (rem / ".lock").exists()
+    assert not fs.exists(f"{path}/.lock")
+    assert fs.cat_file(f"{path}/trajectories/scenario_id=a/part-0.parquet") == \
+        catalog.trajectories.partition_path(out, "a").read_bytes()
 
 
 def test_a_run_whose_lock_was_taken_uploads_nothing_more(tmp_path, monkeypatch):
     monkeypatch.setattr(remote, "HEARTBEAT_S", 0.05)
-    rem = tmp_path / "remote"
+    fs, path = _mem(tmp_path)
     with pytest.raises(remote.RemoteError, match="took over the lock"):
-        with remote.mirrored(f"file://{rem}") as out:
+        with remote.mirrored(f"memory://{path}") as out:
             _write(out, "a")
-            _lock(rem, host="node-7", pid=1, heartbeat=time.time())  # taken over by another
+            _lock(fs, path, host="node-7", pid=1, heartbeat=time.time())  # taken over
             deadline = time.time() + 5
             while time.time() < deadline:
                 time.sleep(0.05)
-                try:
-                    catalog.trajectories.write_partition(out, "b", _table(2), _fp("b"))
-                except remote.RemoteError:
-                    raise
-    assert not (rem / "trajectories" / "scenario_id=b").exists()
-    assert json.loads((rem / ".lock").read_text())["host"] == "node-7"  # theirs, kept
+                catalog.trajectories.write_partition(out, "b", _table(2), _fp("b"))
+    assert not fs.exists(f"{path}/trajectories/scenario_id=b")
+    assert _held(fs, path)["host"] == "node-7"  # theirs, kept
+
+
+def test_a_file_url_and_a_plain_path_run_exclude_each_other(tmp_path):
+    """file:// locks the folder with flock: a plain-path run in another process holds it."""
+    rem = tmp_path / "remote"
+    rem.mkdir()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from pipeline import store\n"
+         f"with store.output_lock({str(rem)!r}):\n print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True, cwd=Path(__file__).resolve().parents[2])
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(LockedError, match=f"in use by another run \\(pid {holder.pid}\\)"):
+            with remote.mirrored(f"file://{rem}"):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with remote.mirrored(f"file://{rem}") as out:  # free again
+        _write(out, "a")
+    assert (rem / "trajectories" / "scenario_id=a" / "part-0.parquet").exists()
 
 
 def test_a_local_out_never_goes_through_the_mirror(tmp_path):
