@@ -66,7 +66,9 @@ def _verbosity_args(p: argparse.ArgumentParser) -> None:
 
 def _workflow_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workflow", "-w", required=True, help="study definition (workflows/*.toml)")
-    p.add_argument("--out", "-o", help="output folder (default: the workflow's study.out)")
+    p.add_argument("--out", "-o", help="output folder, or an fsspec URL such as s3://bucket/prefix "
+                                       "(docs/howto/remote-output.md; default: the workflow's "
+                                       "study.out)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a workflow value, e.g. --set study.flows_vph=[1000,2000]")
     p.add_argument("--workers", type=_workers,
@@ -126,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     pl = sub.add_parser("plot", help="time-space density and speed plots of one scenario")
     _verbosity_args(pl)
-    pl.add_argument("--out", "-o", required=True, help="a traffic output folder")
+    pl.add_argument("--out", "-o", required=True, help="a traffic output folder or URL")
     pl.add_argument("--scenario", "-s", action="append", help="scenario id (default: all)")
     pl.add_argument("--window-s", type=float, help="plot only the first N s of the window")
 
@@ -134,13 +136,13 @@ def build_parser() -> argparse.ArgumentParser:
     xsub = ex.add_subparsers(dest="export_cmd", required=True, parser_class=_Parser)
     xf = xsub.add_parser("fcd", help="a scenario's trajectories as SUMO FCD XML with x/y")
     _verbosity_args(xf)
-    xf.add_argument("--out", "-o", required=True, help="a traffic output folder")
+    xf.add_argument("--out", "-o", required=True, help="a traffic output folder or URL")
     xf.add_argument("--scenario", "-s", required=True, help="scenario id")
     xf.add_argument("--dest", help="file to write (default: OUT/fcd/<scenario>.fcd.xml)")
 
     rp = sub.add_parser("report", help="figures and tables from a finished study folder")
     _verbosity_args(rp)
-    rp.add_argument("--out", "-o", required=True, help="a study output folder")
+    rp.add_argument("--out", "-o", required=True, help="a study output folder or URL")
     return ap
 
 

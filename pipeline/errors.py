@@ -93,6 +93,14 @@ class PowertrainError(ConfigError):
     """A ``[powertrains.*]`` table or its FMU does not fit (a ConfigError: exit code 2)."""
 
 
+class RemoteError(PipelineError):
+    """A remote ``--out`` (an fsspec URL, pipeline/remote.py) cannot be listed, read or written;
+    the message names the URL and the cause. Exit 2, as for a local folder that cannot be
+    written; checked before any scenario runs, and again by every upload."""
+
+    exit_code = ExitCode.INPUT
+
+
 class TraceError(InputError):
     """A trace file is unusable; the message names file, vehicle and column."""
 

@@ -24,9 +24,9 @@ mirror is kept equal to the remote:
   plots, files deleted by a rollback) is uploaded or deleted, the manifest last.
 
 The lock: a ``file://`` folder is locked with ``flock`` on its own ``.lock`` (the lock a
-plain-path run takes, so the two exclude each other). An object store gets a lock object (``.lock``, JSON: token, host, pid, heartbeat) created
-with a conditional PUT (``If-None-Match``; exclusive create on a file system), refreshed every
-``HEARTBEAT_S``. A second run stops with ``LockedError``; a lock whose holder is a dead process
+plain-path run takes, so the two exclude each other). An object store gets a lock object
+(``.lock``, JSON: token, host, pid, heartbeat) created with a conditional PUT
+(``If-None-Match``), refreshed every ``HEARTBEAT_S``. A second run stops with ``LockedError``; a lock whose holder is a dead process
 on this host, or whose heartbeat is older than ``STALE_S``, is taken over (with a warning).
 A run that finds its lock taken over uploads nothing more (the remote counterpart of the
 write fence). This is advisory where flock is not: see docs/howto/remote-output.md.
@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Iterator
 
 from pipeline import outdir
-from pipeline.errors import InputError, LockedError, PipelineError
+from pipeline.errors import InputError, LockedError, PipelineError, RemoteError
 from pipeline.paths import CACHE_ROOT, DIST_NAME
 
 #: ``scheme://`` at the start of ``--out``: a URL. A plain path never goes through fsspec.
@@ -69,12 +69,6 @@ _TMP_RE = re.compile(r"^\..+\.[0-9a-f]{32}\.pipeline-tmp$")  # store.tmp_path's 
 
 #: Mirror folder -> URL, for messages (kept after the run: errors are printed after it).
 SHOWN: dict[str, str] = {}
-
-
-class RemoteError(PipelineError, OSError):
-    """The remote output could not be reached, read or written (exit 2: the output location)."""
-
-    exit_code = InputError.exit_code
 
 
 def is_url(out) -> bool:

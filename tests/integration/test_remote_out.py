@@ -4,7 +4,7 @@ The smoke workflow's all-human scenario (150 s, the shortest window every stage 
 run to S3 and to a local folder; the remote objects must equal the local files byte for byte
 (trajectories, energy, fleet) and carry the same fingerprints and checksums. Then: a resume
 from another machine (a new mirror) finds everything done and uploads nothing, a changed
-setting is refused as stale, a damaged object is caught by its checksum and moved to
+setting is refused as stale and ``--rerun-stale`` replaces it, a damaged object is caught by its checksum and moved to
 ``quarantine/`` on the remote, and the errors of an unreachable or missing bucket.
 
 Everything is read back through S3 (s3fs), never from the run's mirror.
@@ -158,12 +158,24 @@ def test_resume_from_another_machine_recomputes_and_uploads_nothing(s3, runs, ca
     assert set(uploaded) <= {"manifest.json", "scenarios.parquet", "fleet.parquet"}, uploaded
 
 
-def test_changed_setting_is_stale_and_writes_nothing(s3, runs, capsys):
+def test_changed_setting_is_stale_then_rerun_stale_replaces_it(s3, runs, capsys):
     before = _objects(s3)
     argv = ["run", "traffic", *BASE, "--set", "road.step_s=0.2", "--out", URL]
     code, err = _run(argv, capsys)
     assert code == ExitCode.STALE and URL in err and "--rerun-stale" in err, err
-    assert _objects(s3) == before
+    assert _objects(s3) == before  # nothing written, remotely included
+    code, err = _run([*argv, "--rerun-stale"], capsys)
+    assert code == ExitCode.OK, err
+    after = _objects(s3)
+    rel = f"trajectories/scenario_id={SID}/part-0.parquet"
+    assert set(after) == set(before) and after[rel] != before[rel]  # replaced, not added
+    tmp = Path(runs).parent / "rerun.parquet"
+    tmp.write_bytes(s3.cat_file(f"results/study-a/{rel}"))
+    fp = store.read_fingerprint(tmp)
+    assert fp.config["road.step_s"] == 0.2
+    m = json.loads(s3.cat_file("results/study-a/manifest.json"))
+    assert m["partitions"][f"trajectories/scenario_id={SID}"]["digest"] == fp.digest
+    assert m["checksums"][rel] == store.content_digest(tmp)
 
 
 def test_damaged_object_is_caught_and_quarantined_on_the_remote(s3, runs, capsys):
