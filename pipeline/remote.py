@@ -59,6 +59,8 @@ EXTRAS = {"s3": "s3", "s3a": "s3"}
 #: Object stores: a PUT makes the whole object appear at once (S3, GCS, Azure, memory).
 ATOMIC_PUT = {"s3", "s3a", "gs", "gcs", "abfs", "abfss", "az", "memory"}
 LOCK_NAME = ".lock"
+#: Objects downloaded per call at start (one call fetches them concurrently on S3).
+PULL_BATCH = 64
 MANIFEST_NAME = "manifest.json"  # pipeline.catalog.manifest.relpath (catalog is above us)
 #: Seconds between lock refreshes, and the age after which a lock is a dead run's.
 HEARTBEAT_S = 60.0
@@ -387,22 +389,30 @@ class Mirror:
     def pull(self, listing: dict[str, str]) -> None:
         """Make the mirror equal to the remote (listing: ``{rel: version}``)."""
         local = self._scan()
-        for rel, version in sorted(listing.items()):
-            rec = self.index.get(rel)
-            if rec and rec["remote"] == version and local.get(rel) == rec["local"]:
-                continue
-            dest = self.root / rel
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            tmp = dest.with_name(f".{dest.name}.{uuid.uuid4().hex}.pipeline-tmp")
+        todo = [rel for rel, version in sorted(listing.items())
+                if not ((rec := self.index.get(rel)) and rec["remote"] == version
+                        and local.get(rel) == rec["local"])]
+        # In batches, each one call: s3fs fetches a batch's objects concurrently (a new
+        # machine's first run downloads the whole folder, one round trip each otherwise).
+        for i in range(0, len(todo), PULL_BATCH):
+            batch = todo[i:i + PULL_BATCH]
+            tmps = []
+            for rel in batch:
+                dest = self.root / rel
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                tmps.append(dest.with_name(f".{dest.name}.{uuid.uuid4().hex}.pipeline-tmp"))
             try:
-                self.fs.get_file(self.key(rel), str(tmp))
-                os.replace(tmp, dest)
+                self.fs.get([self.key(rel) for rel in batch], [str(t) for t in tmps])
+                for rel, tmp in zip(batch, tmps):
+                    os.replace(tmp, self.root / rel)  # complete, or not there
+                    self.downloads += 1
+                    self._record(rel, listing[rel], _identity((self.root / rel).stat()))
             except Exception as e:  # noqa: BLE001
-                raise RemoteError(f"{self.url}: cannot download {rel} ({_first_line(e)})") from None
+                raise RemoteError(f"{self.url}: cannot download {len(batch)} object(s) from "
+                                  f"{batch[0]} on ({_first_line(e)})") from None
             finally:
-                tmp.unlink(missing_ok=True)
-            self.downloads += 1
-            self._record(rel, version, _identity(dest.stat()))
+                for tmp in tmps:
+                    tmp.unlink(missing_ok=True)
         for rel in sorted(set(local) - set(listing)):  # not on the remote: not the folder's
             (self.root / rel).unlink(missing_ok=True)
             self.index.pop(rel, None)
