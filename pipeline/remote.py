@@ -171,12 +171,10 @@ class Mirror:
 
     # -- opening and closing
     def open(self, create: bool) -> None:
-        self.home.mkdir(parents=True, exist_ok=True)
-        (self.home / "url.txt").write_text(self.url + "\n")
-        self.root.mkdir(exist_ok=True)
+        """List, lock, synchronise (the mirror folder exists: :func:`mirrored` made it)."""
+        (self.home / "url.txt").write_text(self.url + "\n")  # for a person in the cache
         self.root_abs = Path(os.path.abspath(self.root))
-        SHOWN[str(self.root)] = self.url
-        listing = self._list()
+        listing = self._list()  # before the lock: a location that is not there stays so
         if not create and not listing:
             raise InputError(f"{self.url}: no such output folder (run the traffic stage first)")
         self._lock()
@@ -194,8 +192,8 @@ class Mirror:
     def close(self, failed: bool) -> None:
         outdir.unwatch(self)
         try:
-            if self.lost is None:
-                self.push()
+            self._check_held()  # a run that lost its lock does not end as if all were stored
+            self.push()
         except PipelineError as e:
             if not failed:
                 raise

@@ -158,6 +158,16 @@ def test_resume_from_another_machine_recomputes_and_uploads_nothing(s3, runs, ca
     assert set(uploaded) <= {"manifest.json", "scenarios.parquet", "fleet.parquet"}, uploaded
 
 
+def test_export_reads_and_writes_the_remote(s3, runs, capsys):
+    capsys.readouterr()
+    code = main(["export", "fcd", "--out", URL, "--scenario", SID])
+    out = capsys.readouterr().out.strip()
+    assert code == ExitCode.OK and out == f"{URL}/fcd/{SID}.fcd.xml", out
+    xml = s3.cat_file(f"results/study-a/fcd/{SID}.fcd.xml")
+    assert xml.startswith(b"<?xml") and xml.count(b"<timestep ") > 100
+    assert ".lock" not in _objects(s3)
+
+
 def test_changed_setting_is_stale_then_rerun_stale_replaces_it(s3, runs, capsys):
     before = _objects(s3)
     argv = ["run", "traffic", *BASE, "--set", "road.step_s=0.2", "--out", URL]
@@ -191,6 +201,7 @@ def test_damaged_object_is_caught_and_quarantined_on_the_remote(s3, runs, capsys
     code, err = _run(["run", "energy", *BASE, "--out", URL], capsys)
     assert code == ExitCode.CORRUPT, err
     assert f"{URL}/trajectories/scenario_id={SID}/part-0.parquet" in err and "quarantine" in err
+    assert "mirrors" not in err, err
     objs = _objects(s3)
     assert f"trajectories/scenario_id={SID}/part-0.parquet" not in objs
     (moved,) = [k for k in objs if k.startswith(f"quarantine/trajectories/scenario_id={SID}/")]

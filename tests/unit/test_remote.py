@@ -224,6 +224,14 @@ def test_a_run_whose_lock_was_taken_uploads_nothing_more(tmp_path, monkeypatch):
                 catalog.trajectories.write_partition(out, "b", _table(2), _fp("b"))
     assert not fs.exists(f"{path}/trajectories/scenario_id=b")
     assert _held(fs, path)["host"] == "node-7"  # theirs, kept
+    # nothing written after the loss: the run still does not end as if all were stored
+    fs.rm_file(f"{path}/.lock")
+    with pytest.raises(remote.RemoteError, match="took over the lock"):
+        with remote.mirrored(f"memory://{path}") as out:
+            _lock(fs, path, host="node-8", pid=1, heartbeat=time.time())
+            time.sleep(0.3)
+            (out / "report.md").write_text("made after the loss")
+    assert not fs.exists(f"{path}/report.md")
 
 
 def test_a_file_url_and_a_plain_path_run_exclude_each_other(tmp_path):
