@@ -70,6 +70,7 @@ def write_encoded(data: bytes, path: Path, expected: Fingerprint | None) -> str:
     finally:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
+    store.notify_written(path)  # a remote --out uploads it now (pipeline/remote.py)
     return bytes_digest(data)
 
 

@@ -16,7 +16,11 @@ import hashlib
 import io
 import json
 import os
+import signal
 import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -156,6 +160,52 @@ def test_resume_from_another_machine_recomputes_and_uploads_nothing(s3, runs, ca
     assert set(after) == set(before)
     assert not [r for r in uploaded if r.startswith(("trajectories/", "energy/", "scenarios/"))]
     assert set(uploaded) <= {"manifest.json", "scenarios.parquet", "fleet.parquet"}, uploaded
+
+
+def test_killed_run_resumes_from_what_reached_the_remote(s3, runs, tmp_path, capsys,
+                                                         monkeypatch):
+    """SIGKILL the CLI (whole session, as a crash) once its first scenario is on S3; rerun
+    on the same machine: the dead run's lock object is taken over, the stored scenario is
+    neither recomputed nor uploaded again, the other one is run, nothing is duplicated."""
+    url = "s3://results/killed"
+    argv = ["run", "traffic", *BASE[:-3], "--set", "study.flows_vph=[1500,1300]",
+            "--workers", "1", "-q", "--out", url]
+    env = {**os.environ, "PIPELINE_MIRROR_DIR": str(tmp_path / "mirrors")}
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *argv], cwd=ROOT, env=env,
+                            start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not [k for k in _objects(s3, url) if k.startswith("scenarios/")]:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    at_kill = _objects(s3, url)
+    done = [k for k in at_kill if k.startswith("trajectories/")]
+    assert len(done) == 1 and ".lock" in at_kill, ("kill came too late to test resume", at_kill)
+    uploaded = []
+    put = remote.Mirror._put
+    monkeypatch.setattr(remote.Mirror, "_put", lambda self, rel, copy_of=None: (
+        uploaded.append(rel), put(self, rel, copy_of)))
+    code, err = _run(argv[:-3] + ["--out", url], capsys)
+    assert code == ExitCode.OK, err
+    assert "taking over the lock of a dead run" in err and "1 already done, 1 to run" in err, err
+    assert done[0] not in uploaded and f"scenarios/{done[0].split('=')[1].split('/')[0]}.parquet" \
+        not in uploaded, uploaded
+    final = _objects(s3, url)
+    assert final[done[0]] == at_kill[done[0]] and ".lock" not in final
+    trajectories = sorted(k for k in final if k.startswith("trajectories/"))
+    assert trajectories == [f"trajectories/scenario_id=f{f}_p000_s1_human/part-0.parquet"
+                            for f in (1300, 1500)]
+    m = json.loads(s3.cat_file("results/killed/manifest.json"))
+    copy = tmp_path / "object.parquet"
+    for rel in trajectories:
+        copy.write_bytes(s3.cat_file(f"results/killed/{rel}"))
+        fp = store.read_fingerprint(copy)
+        assert m["partitions"][rel.rsplit("/", 1)[0]]["digest"] == fp.digest
+        assert m["checksums"][rel] == store.content_digest(copy)
+    # the scenario the local run made too: the same bytes
+    assert (runs / f"trajectories/scenario_id={SID}/part-0.parquet").read_bytes() == \
+        s3.cat_file(f"results/killed/trajectories/scenario_id={SID}/part-0.parquet")
 
 
 def test_export_reads_and_writes_the_remote(s3, runs, capsys):
