@@ -259,6 +259,33 @@ def test_damaged_object_is_caught_and_quarantined_on_the_remote(s3, runs, capsys
         hashlib.sha256(tmp.read_bytes()).digest()  # the damaged bytes, kept for inspection
 
 
+def test_links_and_quarantine_are_server_side_copies_on_s3(s3, tmp_path):
+    """An accepted normalisation trial (a hard link locally) and a quarantined file become
+    server-side copies on S3 (CopyObject: no bytes uploaded again); the moved one is deleted."""
+    import pyarrow as pa
+
+    from pipeline import catalog
+
+    url = "s3://results/links"
+    with remote.mirrored(url) as out:
+        src = catalog.trajectories.partition_path(out, "trial")
+        catalog.trajectories.write_partition(out, "trial", pa.table({"time_s": [0.0, 0.1]}))
+        sent = []
+        put_file = s3.__class__.put_file
+        s3.__class__.put_file = lambda self, *a, **k: (sent.append(a[0]), put_file(self, *a, **k))
+        try:
+            store.link_or_copy(src, catalog.trajectories.partition_path(out, "grid"))
+            moved = store.quarantine(src, out)
+        finally:
+            s3.__class__.put_file = put_file
+        assert sent == []  # both were copies made by the store itself
+    objs = _objects(s3, url)
+    grid = s3.cat_file("results/links/trajectories/scenario_id=grid/part-0.parquet")
+    assert grid == catalog.trajectories.partition_path(out, "grid").read_bytes()
+    assert "trajectories/scenario_id=trial/part-0.parquet" not in objs
+    assert s3.cat_file(f"results/links/{moved.relative_to(out).as_posix()}") == grid
+
+
 def _closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
