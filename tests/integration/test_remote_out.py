@@ -270,15 +270,18 @@ def test_links_and_quarantine_are_server_side_copies_on_s3(s3, tmp_path):
     with remote.mirrored(url) as out:
         src = catalog.trajectories.partition_path(out, "trial")
         catalog.trajectories.write_partition(out, "trial", pa.table({"time_s": [0.0, 0.1]}))
-        sent = []
-        put_file = s3.__class__.put_file
-        s3.__class__.put_file = lambda self, *a, **k: (sent.append(a[0]), put_file(self, *a, **k))
+        calls = []
+        put = remote.Mirror._put
+        remote.Mirror._put = lambda self, rel, copy_of=None: (calls.append((rel, copy_of)),
+                                                              put(self, rel, copy_of))
         try:
             store.link_or_copy(src, catalog.trajectories.partition_path(out, "grid"))
             moved = store.quarantine(src, out)
         finally:
-            s3.__class__.put_file = put_file
-        assert sent == []  # both were copies made by the store itself
+            remote.Mirror._put = put
+        trial = "trajectories/scenario_id=trial/part-0.parquet"
+        assert calls == [("trajectories/scenario_id=grid/part-0.parquet", trial),
+                         (moved.relative_to(out).as_posix(), trial)]  # copies of the object
     objs = _objects(s3, url)
     grid = s3.cat_file("results/links/trajectories/scenario_id=grid/part-0.parquet")
     assert grid == catalog.trajectories.partition_path(out, "grid").read_bytes()
