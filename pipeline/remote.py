@@ -167,7 +167,10 @@ class Mirror:
 
     @staticmethod
     def _excluded(rel: str) -> bool:
-        return rel == LOCK_NAME or _TMP_RE.match(rel.rsplit("/", 1)[-1]) is not None
+        """Lock files (the folder's and the normalisation trials' own, ``normalisation/.lock``)
+        and temporaries are the mirror's, never the remote's."""
+        name = rel.rsplit("/", 1)[-1]
+        return name == LOCK_NAME or _TMP_RE.match(name) is not None
 
     # -- opening and closing
     def open(self, create: bool) -> None:

@@ -63,10 +63,16 @@ def test_every_write_reaches_the_remote_as_written(tmp_path):
         # the folder's own flock, as a plain-path run takes it
         assert (rem / ".lock").read_text().split()[0] == str(os.getpid())
         _write(out, "b")
+        with store.output_lock(store.resolve_out(out / "normalisation")):  # as the study
+            catalog.trajectories.write_partition(out / "normalisation", "t1", _table(2))
         mirror = _files(out)
     assert _files(rem) == mirror  # byte for byte
     assert set(mirror) == {"manifest.json", "trajectories/scenario_id=a/part-0.parquet",
-                           "trajectories/scenario_id=b/part-0.parquet"}
+                           "trajectories/scenario_id=b/part-0.parquet",
+                           "normalisation/trajectories/scenario_id=t1/part-0.parquet"}
+    # a nested output folder's lock (the normalisation trials') stays in the mirror too
+    assert (out / "normalisation" / ".lock").exists()
+    assert not (rem / "normalisation" / ".lock").exists()
     # no temporary left on the remote (uploads to a file system go through a rename)
     assert not [p for p in rem.rglob("*") if p.name.endswith(".pipeline-tmp")]
 
