@@ -23,13 +23,8 @@ mirror is kept equal to the remote:
 * **At the end** (every exit path but SIGKILL) whatever else changed in the mirror (the report,
   plots, files deleted by a rollback) is uploaded or deleted, the manifest last.
 
-The lock: a ``file://`` folder is locked with ``flock`` on its own ``.lock`` (the lock a
-plain-path run takes, so the two exclude each other). An object store gets a lock object
-(``.lock``, JSON: token, host, pid, heartbeat) created with a conditional PUT
-(``If-None-Match``), refreshed every ``HEARTBEAT_S``. A second run stops with ``LockedError``; a lock whose holder is a dead process
-on this host, or whose heartbeat is older than ``STALE_S``, is taken over (with a warning).
-A run that finds its lock taken over uploads nothing more (the remote counterpart of the
-write fence). This is advisory where flock is not: see docs/howto/remote-output.md.
+The lock (pipeline/remote_lock.py): ``flock`` on a ``file://`` folder, a lock object with a
+heartbeat on an object store; a run that finds its lock taken over uploads nothing more.
 """
 
 from __future__ import annotations
@@ -39,18 +34,17 @@ import json
 import logging
 import os
 import re
-import socket
 import sys
 import threading
-import time
 import uuid
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Iterator
 
-from pipeline import outdir
-from pipeline.errors import InputError, LockedError, PipelineError, RemoteError
+from pipeline import catalog, outdir, store
+from pipeline.errors import InputError, PipelineError, RemoteError
 from pipeline.paths import CACHE_ROOT, DIST_NAME
+from pipeline.remote_lock import LOCK_NAME, RemoteLock, first_line as _first_line
 
 #: ``scheme://`` at the start of ``--out``: a URL. A plain path never goes through fsspec.
 _URL_RE = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
@@ -58,16 +52,11 @@ _URL_RE = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*)://")
 EXTRAS = {"s3": "s3", "s3a": "s3"}
 #: Object stores: a PUT makes the whole object appear at once (S3, GCS, Azure, memory).
 ATOMIC_PUT = {"s3", "s3a", "gs", "gcs", "abfs", "abfss", "az", "memory"}
-LOCK_NAME = ".lock"
 #: Objects downloaded per call at start (one call fetches them concurrently on S3).
 PULL_BATCH = 64
-MANIFEST_NAME = "manifest.json"  # pipeline.catalog.manifest.relpath (catalog is above us)
-#: Seconds between lock refreshes, and the age after which a lock is a dead run's.
-HEARTBEAT_S = 60.0
-STALE_S = 600.0
+MANIFEST_NAME = catalog.manifest.relpath
 #: The mirrors of every URL (one folder each); PIPELINE_MIRROR_DIR moves them.
 MIRROR_ROOT = Path(os.environ.get("PIPELINE_MIRROR_DIR") or CACHE_ROOT / "mirrors")
-_TMP_RE = re.compile(r"^\..+\.[0-9a-f]{32}\.pipeline-tmp$")  # store.tmp_path's names
 
 #: Mirror folder -> URL, for messages (kept after the run: errors are printed after it).
 SHOWN: dict[str, str] = {}
@@ -123,11 +112,6 @@ def _identity(st: os.stat_result) -> list:
     return [st.st_size, st.st_mtime_ns, st.st_ino]
 
 
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0][:200]}" if text else type(e).__name__
-
-
 class Mirror:
     """A remote output folder and its local mirror (module docstring). Use :func:`mirrored`."""
 
@@ -140,18 +124,14 @@ class Mirror:
         # file://: a real folder, with flock: the very lock a plain-path run takes, so the
         # two exclude each other (a lock object there would be the flock file's namesake).
         self.posix = bool(set(protocols) & {"file", "local"})
-        self._flock = None
+        self.lock = RemoteLock(self.fs, self.path, self.url, self.posix)
         key = hashlib.sha256(self.url.encode()).hexdigest()[:20]
         self.home = MIRROR_ROOT / key
         self.root = self.home / "out"        # the output folder the stages run on
         self.journal = self.home / "sync.jsonl"  # what was last seen / put on the remote
         self.index: dict[str, dict] = {}
-        self.token = uuid.uuid4().hex
-        self.lost: str | None = None  # set when another run took the remote lock
         self.uploads = self.downloads = self.deletes = 0
         self._mutex = threading.RLock()
-        self._stop = threading.Event()
-        self._beat: threading.Thread | None = None
 
     # -- remote names
     def key(self, rel: str) -> str:
@@ -170,7 +150,7 @@ class Mirror:
         """Lock files (the folder's and the normalisation trials' own, ``normalisation/.lock``)
         and temporaries are the mirror's, never the remote's."""
         name = rel.rsplit("/", 1)[-1]
-        return name == LOCK_NAME or _TMP_RE.match(name) is not None
+        return name == LOCK_NAME or store.is_temporary(name)
 
     # -- opening and closing
     def open(self, create: bool) -> None:
@@ -180,16 +160,12 @@ class Mirror:
         listing = self._list()  # before the lock: a location that is not there stays so
         if not create and not listing:
             raise InputError(f"{self.url}: no such output folder (run the traffic stage first)")
-        self._lock()
+        self.lock.acquire()
         try:
             self._start(self._list())  # listed again: nothing may change it now
         except BaseException:
-            self._unlock()
+            self.lock.release()
             raise
-        if not self.posix:
-            self._beat = threading.Thread(target=self._heartbeat, daemon=True,
-                                          name="pipeline-remote-lock")
-            self._beat.start()
         outdir.watch(self)
 
     def close(self, failed: bool) -> None:
@@ -202,8 +178,7 @@ class Mirror:
                 raise
             print(f"warning: {self.url}: {e}", file=sys.stderr)  # do not hide the first error
         finally:
-            self._stop.set()
-            self._unlock()
+            self.lock.release()
 
     def _list(self) -> dict[str, str]:
         """``{path under the folder: version}`` of every remote object (lock, temporaries
@@ -228,114 +203,6 @@ class Mirror:
             if not self._excluded(rel):
                 out[rel] = _version(info)
         return out
-
-    # -- the lock object
-    def _lock_record(self) -> bytes:
-        return json.dumps({"token": self.token, "host": socket.gethostname(),
-                           "pid": os.getpid(), "heartbeat": time.time()}).encode()
-
-    def _read_lock(self) -> dict | None:
-        try:
-            return json.loads(self.fs.cat_file(self.key(LOCK_NAME)))
-        except FileNotFoundError:
-            return None
-        except ValueError:
-            return {}  # not ours to read: treated as held by an unknown run
-
-    def _create_lock(self) -> bool:
-        """Create the lock object if absent (False: it exists)."""
-        try:
-            with self.fs.open(self.key(LOCK_NAME), "xb") as f:
-                f.write(self._lock_record())
-            return True
-        except FileExistsError:
-            return False
-        except (NotImplementedError, ValueError, TypeError):
-            # No exclusive create on this backend: check, write, read back (a race between
-            # two starts within one round trip is possible: documented).
-            if self.fs.exists(self.key(LOCK_NAME)):
-                return False
-            self.fs.pipe_file(self.key(LOCK_NAME), self._lock_record())
-            return (self._read_lock() or {}).get("token") == self.token
-
-    def _lock(self) -> None:
-        try:
-            if self.posix:
-                Path(self.path).mkdir(parents=True, exist_ok=True)
-                lock = outdir.output_lock(Path(self.path))
-                lock.__enter__()  # LockedError, InputError (not writable) as for a local --out
-                self._flock = lock
-                return
-            if not self.atomic_put:  # a file system: the folder must exist for the lock file
-                self.fs.makedirs(self.path, exist_ok=True)
-            if self._create_lock():
-                return
-            held = self._read_lock()
-            if held is None and self._create_lock():  # released in between
-                return
-            held = held or {}
-            why = self._stale(held)
-            if why is None:
-                age = time.time() - float(held.get("heartbeat", 0) or 0)
-                raise LockedError(
-                    f"{self.url}: in use by another run (pid {held.get('pid', '?')} on "
-                    f"{held.get('host', '?')}, lock refreshed {age:.0f} s ago); wait for it to "
-                    f"finish, or if that run is dead delete {self.key(LOCK_NAME)} (taken over "
-                    f"by itself after {STALE_S:.0f} s)")
-            print(f"warning: {self.url}: taking over the lock of a dead run ({why})",
-                  file=sys.stderr)
-            self.fs.rm_file(self.key(LOCK_NAME))
-            if not self._create_lock():
-                raise LockedError(f"{self.url}: another run took the lock just now; wait for "
-                                  f"it to finish or choose another --out")
-        except (LockedError, InputError):
-            raise
-        except PermissionError as e:
-            raise RemoteError(f"{self.url}: not writable ({_first_line(e)}); check the "
-                              f"credentials or choose another --out") from None
-        except Exception as e:  # noqa: BLE001
-            raise RemoteError(f"{self.url}: cannot write the output location "
-                              f"({_first_line(e)}); check the URL, the credentials and the "
-                              f"endpoint, or choose another --out") from None
-
-    @staticmethod
-    def _stale(held: dict) -> str | None:
-        """Why a lock record is a dead run's, or None when its run may be alive."""
-        age = time.time() - float(held.get("heartbeat", 0) or 0)
-        if held.get("host") == socket.gethostname() and isinstance(held.get("pid"), int):
-            try:
-                os.kill(held["pid"], 0)
-            except ProcessLookupError:
-                return f"pid {held['pid']} on this host has ended"
-            except PermissionError:
-                pass
-        if held and age > STALE_S:
-            return f"pid {held.get('pid', '?')} on {held.get('host', '?')}, no refresh for {age:.0f} s"
-        return None
-
-    def _heartbeat(self) -> None:
-        while not self._stop.wait(HEARTBEAT_S):
-            try:
-                held = self._read_lock()
-                if (held or {}).get("token") != self.token:
-                    self.lost = f"pid {(held or {}).get('pid', '?')} on {(held or {}).get('host', '?')}"
-                    return
-                self.fs.pipe_file(self.key(LOCK_NAME), self._lock_record())
-            except Exception:  # noqa: BLE001 - a missed refresh; the next one may work
-                pass
-
-    def _unlock(self) -> None:
-        if self.posix:
-            if self._flock is not None:
-                self._flock.__exit__(None, None, None)
-                self._flock = None
-            return
-        try:
-            if (self._read_lock() or {}).get("token") == self.token:
-                self.fs.rm_file(self.key(LOCK_NAME))
-        except Exception as e:  # noqa: BLE001
-            print(f"warning: {self.url}: could not remove the lock object ({_first_line(e)}); "
-                  f"the next run takes it over after {STALE_S:.0f} s", file=sys.stderr)
 
     # -- the journal: per file, the remote version and the mirror file last synchronised
     def _read_journal(self) -> None:
@@ -401,7 +268,7 @@ class Mirror:
             for rel in batch:
                 dest = self.root / rel
                 dest.parent.mkdir(parents=True, exist_ok=True)
-                tmps.append(dest.with_name(f".{dest.name}.{uuid.uuid4().hex}.pipeline-tmp"))
+                tmps.append(store.tmp_path(dest))
             try:
                 self.fs.get([self.key(rel) for rel in batch], [str(t) for t in tmps])
                 for rel, tmp in zip(batch, tmps):
@@ -434,8 +301,8 @@ class Mirror:
                 self._put(MANIFEST_NAME)
 
     def _check_held(self) -> None:
-        if self.lost is not None:
-            raise RemoteError(f"{self.url}: another run ({self.lost}) took over the lock; this "
+        if self.lock.lost is not None:
+            raise RemoteError(f"{self.url}: another run ({self.lock.lost}) took over the lock; this "
                               f"run uploads nothing more (what it finished is in its mirror, "
                               f"{self.root})")
 
@@ -457,7 +324,7 @@ class Mirror:
             else:  # write elsewhere, then rename: never a half-written file at ``key``
                 parent = key.rsplit("/", 1)[0]
                 self.fs.makedirs(parent, exist_ok=True)
-                tmp = f"{parent}/.{rel.rsplit('/', 1)[-1]}.{uuid.uuid4().hex}.pipeline-tmp"
+                tmp = str(store.tmp_path(Path(key)))  # a name cleanup knows
                 if copy_of is not None:
                     self.fs.copy(self.key(copy_of), tmp)
                 else:

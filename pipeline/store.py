@@ -53,6 +53,11 @@ _TMP_RE = re.compile(r"^\..+\.[0-9a-f]{32}" + re.escape(TMP_SUFFIX) + "$")
 QUARANTINE = "quarantine"
 
 
+def is_temporary(name: str) -> bool:
+    """Whether a file name is one :func:`tmp_path` makes (a write in progress, or a killed one's)."""
+    return _TMP_RE.match(name) is not None
+
+
 def partition_dir(root: Path, dataset: str, scenario_id: str) -> Path:
     return Path(root) / dataset / f"scenario_id={scenario_id}"
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import pyarrow as pa
 import pytest
 
-from pipeline import catalog, remote, store
+from pipeline import catalog, remote, remote_lock, store
 from pipeline.cli import main
 from pipeline.errors import ExitCode, InputError, LockedError
 from pipeline.provenance import Fingerprint
@@ -198,7 +198,7 @@ def test_a_live_run_s_lock_object_stops_a_second_run(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("held", [
-    {"host": "node-7", "pid": 4242, "heartbeat": time.time() - 2 * remote.STALE_S},
+    {"host": "node-7", "pid": 4242, "heartbeat": time.time() - 2 * remote_lock.STALE_S},
     {"host": socket.gethostname(), "pid": None, "heartbeat": time.time()},  # pid set below
 ])
 def test_a_dead_run_s_lock_object_is_taken_over(tmp_path, capsys, held):
@@ -218,7 +218,7 @@ def test_a_dead_run_s_lock_object_is_taken_over(tmp_path, capsys, held):
 
 
 def test_a_run_whose_lock_was_taken_uploads_nothing_more(tmp_path, monkeypatch):
-    monkeypatch.setattr(remote, "HEARTBEAT_S", 0.05)
+    monkeypatch.setattr(remote_lock, "HEARTBEAT_S", 0.05)
     fs, path = _mem(tmp_path)
     with pytest.raises(remote.RemoteError, match="took over the lock"):
         with remote.mirrored(f"memory://{path}") as out:
