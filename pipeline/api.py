@@ -10,6 +10,9 @@ index = api.run_study(wf, "runs/nb2")                # traffic + energy + report
 energy = api.evaluate_traces(df, "ev")               # your own traces, in memory
 ```
 
+``out`` may be an fsspec URL (``"s3://bucket/prefix"``; docs/howto/remote-output.md): the run
+works on a local mirror of it, and the paths returned are the mirror's.
+
 Every function takes a loaded :class:`~pipeline.config.Workflow`, a workflow file path, or
 None (the defaults), and raises the CLI's errors (``pipeline.errors``: ``ConfigError`` for bad
 input, ``StaleError``, ``LockedError``, ...; each has ``exit_code``) instead of exiting.
