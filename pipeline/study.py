@@ -96,10 +96,15 @@ def _next_speed(history: list[tuple[float, float]], lo: float, hi: float,
         # no trust region; it brackets the root unless the fleet is too fast even there).
         return float(min(max(knee_mps, lo), hi))
     if below and above:
-        # Bracketed: interpolate between the closest pair on each side (regula falsi),
-        # guarded to stay strictly inside the bracket.
-        v_a, c_a = min(above, key=lambda p: p[1])
-        v_b, c_b = max(below, key=lambda p: p[1])
+        # Bracketed: interpolate within the tightest bracket, the pair of speeds one on each
+        # side that are nearest each other (regula falsi), guarded to stay strictly inside it.
+        # Not the pair of changes nearest zero: near capacity the response is not monotone
+        # (faster CAVs can set off a wave and make the fleet slower, issue 18), and a bracket
+        # chosen by the changes can enclose a speed already tried, which ended the search
+        # (measured, 1 h at 2000 veh/h, 10 % CAVs: 24.59 / 20.36 / 17.84 m/s gave -5.2 / -11.0
+        # / +3.1 %; the changes' pair 17.84-24.59 interpolates to 20.36 again).
+        (v_a, c_a), (v_b, c_b) = min(((a, b) for a in above for b in below),
+                                     key=lambda ab: abs(ab[0][0] - ab[1][0]))
         nxt = v_a + c_a * (v_b - v_a) / (c_a - c_b)
         lo_b, hi_b = sorted((v_a, v_b))
         span = hi_b - lo_b
@@ -187,6 +192,7 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
     # Always replay the search: trials already run are read back from search_dir (so a resumed
     # study repeats the same deterministic sequence of speeds without re-simulating).
     active = list(cav)
+    stuck: set[str] = set()  # searches that stopped with no new speed to try
     for it in range(n.max_iterations):
         if not active:
             break
@@ -215,7 +221,8 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                 continue
             nxt = _next_speed(history[sid], n.speed_min_mps, n.speed_max_mps, v_k)
             if any(abs(nxt - v) < 1e-3 for v, _ in history[sid]):
-                continue  # pinned at a bound or no progress possible: stop searching
+                stuck.add(sid)  # pinned at a bound or no progress possible: stop searching
+                continue
             speed[sid] = nxt
             still.append(sc)
         active = still
@@ -240,6 +247,9 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                         f"travel time does not respond to the CAV speed ({why})")
             elif any(v in (n.speed_min_mps, n.speed_max_mps) for v, _ in history[sid]):
                 note = f"closest {best_c:+.1%} after {len(history[sid])} trial(s); speed bound reached"
+            elif sid in stuck:
+                note = (f"closest {best_c:+.1%} after {len(history[sid])} trial(s); no untried "
+                        f"speed left in the bracket")
             else:
                 note = f"closest {best_c:+.1%} after {len(history[sid])} trial(s); iteration limit"
             _copy_accepted(wf, search_dir, out_dir, trials[sid][k], sid, batch)

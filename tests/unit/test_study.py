@@ -19,6 +19,15 @@ def test_secant_then_bisection_converge_on_a_monotone_response():
     assert abs(h[-1][1]) < 1e-3
 
 
+def test_a_non_monotone_response_is_searched_in_the_tightest_bracket():
+    # Measured (1 h, 2000 veh/h, 10 % ACC, seed 2): faster CAVs made the fleet slower at 24.59
+    # than at 20.36 m/s. The bracket is 17.84-20.36 (the nearest speeds on either side), so the
+    # next trial is regula falsi inside it, not 20.36 again (which stopped the search).
+    h = [(24.587, -0.052), (20.36, -0.110), (17.841, 0.031)]
+    expected = 17.841 + 0.031 * (20.36 - 17.841) / (0.031 + 0.110)
+    assert abs(_next_speed(h, 15, 33) - expected) < 1e-9
+
+
 def test_speed_is_clipped_to_bounds():
     assert _next_speed([(30.0, 0.9)], 10, 33) == 33
 
