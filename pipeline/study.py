@@ -84,6 +84,20 @@ def _insensitive(history: list[tuple[float, float]], knee_mps: float = 0.0) -> b
     return (c0 - c1) / predicted < INSENSITIVE_SHARE
 
 
+def _bracketed(history: list[tuple[float, float]]) -> bool:
+    """Whether trials lie on both sides: one too fast (change < 0), one too slow (> 0)."""
+    return any(c < 0 for _, c in history) and any(c > 0 for _, c in history)
+
+
+def _search_done(history: list[tuple[float, float]], tolerance: float, knee_mps: float) -> bool:
+    """Whether the last trial ends a search: within tolerance, or a travel time that does not
+    respond to the CAV speed. Bracketed (a trial on each side), a flat last pair is not the
+    end: the response can be a step between them (measured, 10 % MPC at 2000 veh/h: -3.4 % at
+    21.83 m/s, -3.8 % at 20.41, +3.6 % at 18.93), and the bracket is still to search."""
+    return abs(history[-1][1]) <= tolerance or (not _bracketed(history)
+                                                and _insensitive(history, knee_mps))
+
+
 def _next_speed(history: list[tuple[float, float]], lo: float, hi: float,
                 knee_mps: float | None = None) -> float:
     """Next candidate speed from (speed, travel-time change) pairs; see module docstring."""
@@ -217,7 +231,7 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                 # reference): nothing to normalise against; a NaN speed must not be tried.
                 continue
             v_k = knee[(sc.flow_vph, sc.seed)]
-            if abs(change) <= n.tolerance or _insensitive(history[sid], v_k):
+            if _search_done(history[sid], n.tolerance, v_k):
                 continue
             nxt = _next_speed(history[sid], n.speed_min_mps, n.speed_max_mps, v_k)
             if any(abs(nxt - v) < 1e-3 for v, _ in history[sid]):
@@ -239,7 +253,8 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                         "measured window, here or in the all-human reference): not normalised")
             elif ok:
                 note = None  # converged: nothing to say (null, schema.NORMALISATION)
-            elif _insensitive(history[sid], knee[(sc.flow_vph, sc.seed)]):
+            elif (not _bracketed(history[sid])
+                  and _insensitive(history[sid], knee[(sc.flow_vph, sc.seed)])):
                 why = ("CAVs held by slower vehicles ahead on the single lane" if best_c < 0 else
                        "the fleet is slower than all-human at every CAV speed tried; seen near "
                        "capacity, 2000 veh/h with 10-50 % MPC CAVs")

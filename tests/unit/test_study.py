@@ -1,4 +1,4 @@
-from pipeline.study import _next_speed
+from pipeline.study import _insensitive, _next_speed, _search_done
 from pipeline.traffic.stage import Trial
 from pipeline.traffic.scenario import Scenario
 
@@ -26,6 +26,19 @@ def test_a_non_monotone_response_is_searched_in_the_tightest_bracket():
     h = [(24.587, -0.052), (20.36, -0.110), (17.841, 0.031)]
     expected = 17.841 + 0.031 * (20.36 - 17.841) / (0.031 + 0.110)
     assert abs(_next_speed(h, 15, 33) - expected) < 1e-9
+
+
+def test_a_flat_last_pair_inside_a_bracket_does_not_end_the_search():
+    # Measured (1 h, 2000 veh/h, 10 % MPC, seed 1, in trial order): the last two trials are flat
+    # (-3.4 / -3.8 %), which alone reads as "insensitive", but 18.93 m/s was too slow: the
+    # response is a step inside 18.93-20.41 m/s, and the next trial is inside it.
+    h = [(24.587, -0.0339), (18.928, 0.0356), (21.826, -0.0341), (20.409, -0.0382)]
+    knee = 18.9282
+    assert _insensitive(h, knee)  # what ended the search before
+    assert not _search_done(h, 0.02, knee)
+    assert 18.928 < _next_speed(h, 15, 33, knee) < 20.409
+    # unbracketed, the same flat pair does end it; within tolerance always
+    assert _search_done(h[2:], 0.02, knee) and _search_done([(20.0, 0.01)], 0.02, knee)
 
 
 def test_speed_is_clipped_to_bounds():
