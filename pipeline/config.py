@@ -159,9 +159,10 @@ class HumanConfig:
                              "(leader) or used as the perception delay of a standing driver "
                              "(speed, the first version)")
     # 1.0: the driver sees its own speed as late as the gap and its leader (the model before
-    # the calibration); < 1: earlier. 0.5 is the calibrated default (docs/calibration.md). The split is a modelling choice: Treiber, Kesting & Helbing (2006)
-    # separate reaction time from estimation errors, and the own speed (vestibular, optical
-    # flow) is not the same stimulus as the leader's gap (docs/calibration.md).
+    # the calibration); < 1: earlier; 0.5 is the calibrated default (docs/calibration.md). The
+    # split is a modelling choice: Treiber, Kesting & Helbing (2006) separate reaction time
+    # from estimation errors, and the own speed (vestibular, optical flow) is not the same
+    # stimulus as the leader's gap (docs/calibration.md).
     own_speed_delay_share: float = _f(0.5, lo=0.0, hi=1.0,
                                       doc="w99: the own speed is seen this share of the "
                                           "perception delay late (1 = as late as the gap, "
