@@ -4,8 +4,8 @@ import sys, glob, pandas as pd, pyarrow.parquet as pq
 for out in sys.argv[1:]:
     rows = []
     for f in glob.glob(f"{out}/energy/**/*.parquet", recursive=True):
-        if "p000" not in f and "p100" not in f and "p070_s1_mpc" not in f:
-            continue
+        if "p000" not in f and not ("p100" in f and "mpc" in f):
+            continue  # only the two rows printed: all-human and 100 % MPC
         t = pq.read_table(f, columns=["scenario_id", "powertrain", "driver", "status", "distance_m", "energy_mj", "brake_friction_kwh", "braking_kwh", "regen_kwh", "aero_kwh", "kinetic_kwh"]).to_pandas()
         rows.append(t)
     d = pd.concat(rows)

@@ -1,19 +1,9 @@
 """Diagnostic of the real-SUMO platoon test (tests/integration/test_waves.py) with overrides."""
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]  # the repository
-import sys, pathlib
 import numpy as np
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "integration"))
-import test_waves as tw
-from pipeline.workflow import load_workflow
 
-overrides = sys.argv[1:]
-orig = tw.load_workflow
-tw.load_workflow = lambda p, o: orig(p, list(o) + overrides)
-import tempfile
-d = pathlib.Path(tempfile.mkdtemp())
-model = "w99"
-ts, xs, vs = tw._platoon(d, model)
+from _platoon import run, tw
+
+ts, xs, vs = run(tw.SEED)
 drop, tgo, xgo = tw._disturbance(ts, xs, vs)
 print("front km/h (test):", tw._front_speed_kmh(ts, xs, vs))
 L = 4.59

@@ -1,18 +1,13 @@
 """Platoon of tests/integration/test_waves.py, model draws seeds 1-3, with overrides."""
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]  # the repository
-import sys, pathlib, tempfile
 import numpy as np
-sys.path.insert(0, str(ROOT)); sys.path.insert(0, str(ROOT / "tests" / "integration"))
-import test_waves as tw
 from scipy.stats import theilslopes
-orig = tw.load_workflow
-over = sys.argv[1:]
-tw.load_workflow = lambda p, o: orig(p, list(o) + over)
+
+from _platoon import OVERRIDES, run, tw
+
 L = 4.59
 out = []
 for seed in (1, 2, 3):
-    tw.SEED = seed
-    ts, xs, vs = tw._platoon(pathlib.Path(tempfile.mkdtemp()), "w99")
+    ts, xs, vs = run(seed)
     drop, tgo, xgo = tw._disturbance(ts, xs, vs)
     ok = ~np.isnan(tgo)
     if ok.sum() < 3:
@@ -22,4 +17,4 @@ for seed in (1, 2, 3):
     lag = tgo[j] - tgo[j - 1]
     gaps = [np.median((xs[:, i - 1] - L - xs[:, i])[vs[:, i] < 0.5]) for i in range(1, xs.shape[1]) if (vs[:, i] < 0.5).any()]
     out.append(f"s{seed}: fit {tw._front_speed_kmh(ts, xs, vs):.1f} TS {ts_kmh:.1f} km/h lag {np.median(lag):.2f} s stopped {ok.sum()} standgap {np.median(gaps) if gaps else np.nan:.1f} m")
-print(" ".join(over), "|", " ; ".join(out))
+print(" ".join(OVERRIDES), "|", " ; ".join(out))

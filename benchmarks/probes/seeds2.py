@@ -1,16 +1,13 @@
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]  # the repository
-import sys, pathlib, tempfile
+"""The platoon of tests/integration/test_waves.py over five seeds of the model's draws (the
+test's SEED), at the test's settings: jam-front fits, departure lags."""
 import numpy as np
-sys.path.insert(0, str(ROOT)); sys.path.insert(0, str(ROOT / "tests" / "integration"))
-import test_waves as tw
 from scipy.stats import theilslopes
-orig = tw.load_workflow
-over = sys.argv[1:]
-tw.load_workflow = lambda p, o: orig(p, list(o) + over)
+
+from _platoon import run, tw
+
 L = 4.59
 for seed in (1, 2, 3, 4, 5):
-    tw.SEED = seed
-    ts, xs, vs = tw._platoon(pathlib.Path(tempfile.mkdtemp()), "w99")
+    ts, xs, vs = run(seed)
     drop, tgo, xgo = tw._disturbance(ts, xs, vs)
     ok = ~np.isnan(tgo)
     ts_kmh = -theilslopes(xgo[ok], tgo[ok])[0] * 3.6

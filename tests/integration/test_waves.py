@@ -17,8 +17,7 @@ import pytest
 
 from pipeline.workflow import load_workflow
 from pipeline.traffic import scenario as scn
-from pipeline.traffic.metrics import WAVE_MIN_SPAN_M, WAVE_UPSTREAM_KMH, congested_regions, \
-    speed_cells
+from pipeline.traffic.metrics import WAVE_UPSTREAM_KMH, wave_measures, wave_regions
 from pipeline.traffic.commanded import HumanLoop
 from pipeline.traffic.sim import run_scenario
 
@@ -161,26 +160,25 @@ def test_sumo_w99_disturbance_does_not_grow_to_stop_and_go(tmp_path):
 STREAM_S = 1200
 
 
-def _stream_regions(model: str):
+def _stream(model: str):
+    """(trajectory, x_in_m, x_out_m, t0_s, t1_s) of the stream's measured window."""
     wf = load_workflow(None, [f"humans.model={model}", f"study.duration_s={STREAM_S}"])
     run = run_scenario(wf, scn.Scenario(2000.0, 0.0, 1, "none", wf.cav.max_speed_mps))
     assert run.collisions == 0
-    traj = run.trajectory.to_pandas()
     x_in, x_out = wf.road.boundary_m, wf.road.length_m - wf.road.boundary_m
-    cells = speed_cells(traj, x_in, x_out, run.warmup_end_s, run.warmup_end_s + STREAM_S)
-    return [r for r in congested_regions(*cells) if r.span_m >= WAVE_MIN_SPAN_M]
+    return (run.trajectory.to_pandas(), x_in, x_out, run.warmup_end_s,
+            run.warmup_end_s + STREAM_S)
 
 
 def test_default_model_stream_forms_waves_travelling_upstream():
     wf = load_workflow(None, [])
     assert wf.humans.model == "w99"  # the default, as a user gets it
-    big = _stream_regions("w99")
-    lo, hi = WAVE_UPSTREAM_KMH
-    waves = [r for r in big if lo <= r.upstream_speed_kmh <= hi]
-    assert waves, [(r.t_start_s, r.span_m, r.upstream_speed_kmh) for r in big]
+    # the scenario table's rule: slow regions spanning 400 m, upstream at 10-25 km/h
+    waves = wave_regions(*_stream("w99"))
+    assert waves
     # a stop-and-go wave lives for minutes and sweeps the road upstream, not one slow cell
     assert max(r.duration_s for r in waves) >= 120.0
 
 
 def test_sumo_w99_stream_forms_no_slow_region():
-    assert _stream_regions("sumo-w99") == []
+    assert wave_measures(*_stream("sumo-w99"))["congested_regions_400m"] == 0
