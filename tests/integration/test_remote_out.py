@@ -82,7 +82,10 @@ def _objects(fs, url: str = URL) -> dict[str, str]:
     """{key under the prefix: ETag} of every remote object."""
     fs.invalidate_cache()
     prefix = url.removeprefix("s3://") + "/"
-    return {k[len(prefix):]: v["ETag"] for k, v in fs.find(prefix, detail=True).items()}
+    # A prefix with no object yet is answered by s3fs with an info lookup: if a writer's first
+    # object lands between the two requests, that lookup is a directory entry (no ETag).
+    return {k[len(prefix):]: v["ETag"] for k, v in fs.find(prefix, detail=True).items()
+            if v.get("type") == "file"}
 
 
 def _remote_digests(fs, dataset: str) -> dict[str, str]:
