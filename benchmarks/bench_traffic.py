@@ -54,8 +54,8 @@ def main() -> None:
         row = run_one(wf, sc, Path(d))
         total, cpu = time.perf_counter() - t0, time.process_time() - c0
     sim_s = row["warmup_end_s"] + a.duration
-    print(f"scenario {sc.scenario_id}: simulated {sim_s:.0f} s ({row['steps']} steps), "
-          f"{row['n_vehicles']} vehicles, inserted {row['inserted']} in the window "
+    print(f"scenario {sc.scenario_id}: simulated {sim_s:.0f} s "
+          f"({round(sim_s / wf.road.step_s)} steps), {row['n_vehicles']} vehicles, inserted {row['inserted']} in the window "
           f"({row['supported_flow_vph']:.0f} veh/h), collisions {row['collisions']}")
     print(f"SUMO run incl. recording: {row['wall_time_s']:.2f} s wall, "
           f"real-time factor {sim_s / row['wall_time_s']:.0f}x")
@@ -68,7 +68,7 @@ def main() -> None:
         print(f"issue 18: all-human SUMO run with humans.model={wf.humans.model} {rtf:.0f}x "
               f"real time, target >= 200x: {'met' if rtf >= 200 else 'NOT met'} (wall time: "
               f"re-measure on a quiet machine)")
-    if row["controller_time_s"]:
+    if row.get("controller_time_s"):
         print(f"controller time: {row['controller_time_s']:.2f} s "
               f"({100 * row['controller_time_s'] / row['wall_time_s']:.0f}% of the run)")
 

@@ -16,6 +16,12 @@ above the platoon speed set by the slower humans, and responds like 1 / speed be
   CAVs and ``v_k`` the predicted answer, and measured on the paper's grid (600 s at 500 / 1250
   / 2000 veh/h, MPC / ACC / CACC, seed 1) ``v_k`` met the +-2 % at 51 of the 54 points with
   >= 50 % CAVs (misses: MPC at 2000 veh/h and 50-70 %, +2.9 to +6.9 %);
+* it is at ``v_k`` at every CAV share when the all-human reference has stop-and-go waves
+  (its ``waves`` > 0): CAVs at v0 then damp the waves and the fleet is faster than the
+  reference, however few they are. Measured on the 2000 veh/h column (1 h, 3 seeds, MPC / ACC
+  / CACC, 10-40 % CAVs; docs/calibration.md): v0 met the +-2 % at 5 of 36 points (+1.3 to
+  -13.4 %); ``v_k``, where the search tried it (31 points), at 22 (all 9 misses too slow, +2.0
+  to +3.6 %: MPC at 10-40 % and one ACC point), and the step after a miss starts from there;
 * a fleet too fast above the knee jumps to ``v_k`` next (before: steps of ``v (1 + c)`` chased
   the flat part: 4 trials at 80-90 % CAVs, and at 50-70 % the search stopped unconverged);
 * otherwise a step from speed v with relative travel-time change c is ``v (1 + c)``, later
@@ -137,10 +143,11 @@ def _next_speed(history: list[tuple[float, float]], lo: float, hi: float,
     return float(min(max(nxt, lo), hi))
 
 
-def _first_speed(sc: Scenario, knee_mps: float, n) -> float:
-    """The first trial's CAV speed: the default, or the knee at high CAV shares (module
-    docstring)."""
-    if sc.penetration >= n.knee_first_penetration and math.isfinite(knee_mps):
+def _first_speed(sc: Scenario, knee_mps: float, n, reference_waves: float = 0.0) -> float:
+    """The first trial's CAV speed: the default, or the knee at high CAV shares or when the
+    all-human reference has stop-and-go waves (module docstring)."""
+    waves = reference_waves > 0  # NaN (no wave measure for this road) counts as none
+    if (sc.penetration >= n.knee_first_penetration or waves) and math.isfinite(knee_mps):
         return float(min(max(knee_mps, n.speed_min_mps), n.speed_max_mps))
     return sc.cav_max_speed_mps
 
@@ -199,10 +206,12 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                                           rerun_stale=rerun_stale)
     t_ref = {(r.flow_vph, r.seed): r.mean_travel_time_s for r in ref_table.itertuples()}
     knee = {(r.flow_vph, r.seed): r.mean_speed_mps for r in ref_table.itertuples()}
+    waves = {(r.flow_vph, r.seed): float(getattr(r, "waves", 0.0)) for r in ref_table.itertuples()}
     search_dir = catalog.normalisation_trials.path(out_dir)
     history: dict[str, list[tuple[float, float]]] = {sc.scenario_id: [] for sc in cav}
     trials: dict[str, list[Trial]] = {sc.scenario_id: [] for sc in cav}
-    speed = {sc.scenario_id: _first_speed(sc, knee[(sc.flow_vph, sc.seed)], n) for sc in cav}
+    speed = {sc.scenario_id: _first_speed(sc, knee[(sc.flow_vph, sc.seed)], n,
+                                          waves[(sc.flow_vph, sc.seed)]) for sc in cav}
     # Always replay the search: trials already run are read back from search_dir (so a resumed
     # study repeats the same deterministic sequence of speeds without re-simulating).
     active = list(cav)

@@ -98,6 +98,17 @@ def test_first_trial_from_half_penetration_is_the_knee():
     assert _first_speed(Scenario(2000.0, 1.0, 1, "mpc", 24.5872), 3.0, n) == n.speed_min_mps
 
 
+def test_first_trial_is_the_knee_at_every_share_when_the_reference_waves():
+    from pipeline.config import NormalisationConfig
+    from pipeline.study import _first_speed
+
+    n = NormalisationConfig()
+    sc = Scenario(2000.0, 0.1, 1, "mpc", 24.5872)
+    assert _first_speed(sc, 18.93, n, reference_waves=3) == 18.93
+    assert _first_speed(sc, 18.93, n, reference_waves=0) == 24.5872
+    assert _first_speed(sc, 18.93, n, reference_waves=float("nan")) == 24.5872
+
+
 def test_a_pair_across_the_knee_is_not_called_insensitive():
     from pipeline.study import _insensitive
 
