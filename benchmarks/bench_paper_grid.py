@@ -28,7 +28,7 @@ The energy and report stages are not included (see benchmarks/bench_energy.py).
 
 Usage: python benchmarks/bench_paper_grid.py [--duration 300] [--penetrations all|0,0.5,1]
        [--controllers mpc,acc,cacc] [--trials 3 | --trials-from runs/x/normalisation.parquet]
-       [--workers 2]
+       [--workers 2] [--set humans.model=sumo-w99 ...]
 """
 
 from __future__ import annotations
@@ -52,9 +52,9 @@ PAPER_SEEDS = 3
 TARGET_H = 2.0  # issue 13
 
 
-def _measure(duration_s: float, sc: Scenario, out: str) -> dict:
+def _measure(duration_s: float, sc: Scenario, out: str, sets: tuple[str, ...] = ()) -> dict:
     """One scenario in this (fresh) process: run_one plus its own CPU and wall time."""
-    wf = load_workflow("workflows/paper.toml", [f"study.duration_s={duration_s}"])
+    wf = load_workflow("workflows/paper.toml", [f"study.duration_s={duration_s}", *sets])
     w0, c0 = time.perf_counter(), time.process_time()
     row = run_one(wf, sc, Path(out))
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
@@ -81,10 +81,12 @@ def main() -> None:
     ap.add_argument("--trials", type=float, default=3.0)
     ap.add_argument("--trials-from", default=None)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--set", action="append", default=[], dest="sets",
+                    help="KEY=VALUE workflow override, e.g. humans.model=sumo-w99 (repeatable)")
     a = ap.parse_args()
     pens = PAPER_PENETRATIONS if a.penetrations == "all" else [float(x) for x in a.penetrations.split(",")]
     ctrls = a.controllers.split(",")
-    wf = load_workflow("workflows/paper.toml", [f"study.duration_s={a.duration}"])
+    wf = load_workflow("workflows/paper.toml", [f"study.duration_s={a.duration}", *a.sets])
     todo = [Scenario(2000.0, p, 1, ctrl if p > 0 else "none", wf.cav.max_speed_mps)
             for ctrl in ctrls for p in pens if p > 0 or ctrl == ctrls[0]]
     results: dict[str, dict] = {}
@@ -92,7 +94,7 @@ def main() -> None:
         b0 = time.perf_counter()
         # One process per scenario (max_tasks_per_child=1): libsumo holds one simulation.
         with ProcessPoolExecutor(a.workers, max_tasks_per_child=1) as pool:
-            futs = {sc.scenario_id: pool.submit(_measure, a.duration, sc, d) for sc in todo}
+            futs = {sc.scenario_id: pool.submit(_measure, a.duration, sc, d, tuple(a.sets)) for sc in todo}
             for sc in todo:
                 r = results[sc.scenario_id] = futs[sc.scenario_id].result()
                 row = r["row"]
