@@ -25,7 +25,7 @@ import numpy as np
 from pipeline.control.mpc.settings import mpc_settings
 from pipeline.workflow import load_workflow
 from pipeline.control.mpc.native import NativeFleet
-from pipeline.control.mpc.replay import _IN, _OUT, RecordingFleet
+from pipeline.control.mpc.replay import _OUT, RecordingFleet, replay_alternating
 from pipeline.traffic.scenario import Scenario
 from pipeline.traffic.sim import run_scenario
 
@@ -47,22 +47,7 @@ def main() -> None:
         run_cpu_s = time.process_time() - c0  # the whole run (SUMO, loop, recording, new fleet)
         fleets = {"base": NativeFleet(settings, library=a.baseline_lib),
                   "new": NativeFleet(settings)}
-        cpu = dict.fromkeys(fleets, 0.0)
-        outs: dict[str, dict[str, list]] = {k: {o: [] for o in _OUT} for k in fleets}
-        for ev in rec_fleet.recording.events:
-            for name, fleet in fleets.items():
-                if ev[0] == "start":
-                    fleet.start(ev[1], ev[2])
-                elif ev[0] == "stop":
-                    fleet.stop(ev[1])
-                else:
-                    args = [ev[2][k] for k in _IN]
-                    c0 = time.process_time()
-                    out = fleet.step(ev[1], *args, leader_key=ev[2].get("leader_key"))
-                    cpu[name] += time.process_time() - c0
-                    for o in _OUT:
-                        outs[name][o].append(np.array(getattr(out, o), copy=True))
-        cat = {k: {o: np.concatenate(v) for o, v in d.items()} for k, d in outs.items()}
+        cpu, cat = replay_alternating(fleets, rec_fleet.recording)
         same = all(np.array_equal(cat["base"][o], cat["new"][o]) for o in _OUT)
         n = rec_fleet.recording.n_vehicle_steps
         hours = run.end_s / 3600.0

@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import time
 
 import numpy as np
 
 from pipeline.control.mpc.native import NativeFleet
-from pipeline.control.mpc.replay import _IN, _OUT, RecordingFleet
+from pipeline.control.mpc.replay import RecordingFleet, replay_alternating
 from pipeline.control.mpc.settings import mpc_settings
 from pipeline.traffic.scenario import Scenario
 from pipeline.traffic.sim import run_scenario
@@ -61,22 +60,7 @@ def main() -> None:
     for v in variants:
         fleets[v] = NativeFleet(dataclasses.replace(
             base, osqp=dataclasses.replace(base.osqp, **_parse(v))))
-    cpu = dict.fromkeys(fleets, 0.0)
-    outs = {k: {o: [] for o in _OUT} for k in fleets}
-    for ev in rec.recording.events:
-        for name, fleet in fleets.items():
-            if ev[0] == "start":
-                fleet.start(ev[1], ev[2])
-            elif ev[0] == "stop":
-                fleet.stop(ev[1])
-            else:
-                args = [ev[2][k] for k in _IN]
-                c0 = time.process_time()
-                out = fleet.step(ev[1], *args, leader_key=ev[2].get("leader_key"))
-                cpu[name] += time.process_time() - c0
-                for o in _OUT:
-                    outs[name][o].append(np.array(getattr(out, o), copy=True))
-    cat = {k: {o: np.concatenate(v) for o, v in d.items()} for k, d in outs.items()}
+    cpu, cat = replay_alternating(fleets, rec.recording)
     n = rec.recording.n_vehicle_steps
     ref = cat["defaults"]
     print(f"{'variant':28s} {'us/step':>8s} {'vs defaults':>11s} {'iterations':>10s} "

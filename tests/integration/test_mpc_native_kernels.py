@@ -16,7 +16,7 @@ import sys
 import numpy as np
 
 from pipeline.control.mpc.native import NativeFleet
-from pipeline.control.mpc.replay import replay
+from pipeline.control.mpc.replay import replay, replay_alternating
 
 
 def test_straight_line_kkt_solves_and_fused_update_are_bit_identical_to_osqps(recording):
@@ -32,6 +32,18 @@ def test_straight_line_kkt_solves_and_fused_update_are_bit_identical_to_osqps(re
     assert rec.n_vehicle_steps >= 10_000 and out_fast["iterations"].sum() > 100_000
     for key in ("accel_mps2", "status", "mode", "iterations", "slack_active"):
         np.testing.assert_array_equal(out_fast[key], out_osqp[key], err_msg=key)
+
+
+def test_alternating_replay_gives_each_fleet_what_a_replay_of_its_own_gives(recording):
+    """The A/B benchmarks interleave fleets event by event; fleets are independent, so each
+    one's outputs must be those of a replay through it alone."""
+    settings, rec = recording
+    alone = replay(NativeFleet(settings), rec)
+    cpu, outs = replay_alternating({"a": NativeFleet(settings), "b": NativeFleet(settings)}, rec)
+    assert cpu["a"] > 0 and cpu["b"] > 0
+    for name in ("a", "b"):
+        for key in ("accel_mps2", "status", "mode", "iterations", "slack_active"):
+            np.testing.assert_array_equal(outs[name][key], alone[key], err_msg=f"{name} {key}")
 
 
 class _Vec(ctypes.Structure):  # OSQPVectorf_ (algebra_impl.h): values, length (OSQPInt = int)

@@ -7,6 +7,7 @@ fresh backends, whose outputs must agree (open loop: every backend sees the same
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,6 +68,29 @@ def replay(fleet, recording: Recording) -> dict[str, np.ndarray]:
             for k in _OUT:
                 chunks[k].append(np.array(getattr(out, k), copy=True))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in chunks.items()}
+
+
+def replay_alternating(fleets: dict, recording: Recording) -> tuple[dict[str, float],
+                                                                    dict[str, dict[str, np.ndarray]]]:
+    """Feed ``recording`` to every fleet of ``fleets`` (name -> fresh backend), event by event
+    in turn, so all see the same machine noise (benchmarks: A/B in one process). Returns each
+    fleet's process time inside ``step`` (s) and its outputs, concatenated."""
+    cpu = dict.fromkeys(fleets, 0.0)
+    outs: dict[str, dict[str, list]] = {k: {o: [] for o in _OUT} for k in fleets}
+    for ev in recording.events:
+        for name, fleet in fleets.items():
+            if ev[0] == "start":
+                fleet.start(ev[1], ev[2])
+            elif ev[0] == "stop":
+                fleet.stop(ev[1])
+            else:
+                args = [ev[2][k] for k in _IN]
+                c0 = time.process_time()
+                out = fleet.step(ev[1], *args, leader_key=ev[2].get("leader_key"))
+                cpu[name] += time.process_time() - c0
+                for o in _OUT:
+                    outs[name][o].append(np.array(getattr(out, o), copy=True))
+    return cpu, {k: {o: np.concatenate(v) for o, v in d.items()} for k, d in outs.items()}
 
 
 def recorded_outputs(recording: Recording) -> dict[str, np.ndarray]:
