@@ -4,8 +4,8 @@ flow of a column run decomposed by who follows whom.
 Arguments: a column folder (a study's output, e.g. the 2000 veh/h column of docs/calibration.md)
 and optionally ``--seeds 1,2,3`` and ``--controllers mpc,acc,cacc``. Or ``--runs OUT:SCENARIO
 ...`` (any run, e.g. the normalisation trials in ``OUT/normalisation``): per run its supported
-flow and mean speed, and per pair class the median and the distance-weighted mean time
-headway in the control volume.
+flow and mean speed, per pair class the median and the distance-weighted mean time headway in
+the control volume, and the share of the humans' (HH) distance driven at gaps over 60 m.
 
 For each scenario and road region (the entry, ``0 .. road.boundary_m``, and the control volume),
 over the measurement window and every vehicle-sample with a leader: Edie's flow is mean speed
@@ -77,8 +77,9 @@ def _samples(out: str, sid: str, t0: float, t1: float, max_gap_m: float) -> pd.D
 
 def runs(specs: list[str], road_m: float, boundary_m: float, max_gap_m: float) -> None:
     print("| run | CAV speed (m/s) | supported flow (veh/h) | mean speed (m/s) | "
-          + " | ".join(f"{k}: median / mean h (s)" for k in CLASSES) + " |")
-    print("|---" * (4 + len(CLASSES)) + "|")
+          + " | ".join(f"{k}: median / mean h (s)" for k in CLASSES)
+          + " | HH distance at gaps > 60 m |")
+    print("|---" * (5 + len(CLASSES)) + "|")
     for out, sid in (s.rsplit(":", 1) for s in specs):
         r = pd.read_parquet(f"{out}/scenarios/{sid}.parquet").iloc[0]
         d = _samples(out, sid, r.warmup_end_s, r.warmup_end_s + r.duration_s, max_gap_m)
@@ -89,8 +90,10 @@ def runs(specs: list[str], road_m: float, boundary_m: float, max_gap_m: float) -
             cells.append("-" if g.empty else
                          f"{np.median(g.spacing_m / g.speed_mps):.2f} / "
                          f"{g.spacing_m.sum() / g.speed_mps.sum():.2f}")
+        hh = d[d.cls == "HH"]
+        far = hh.speed_mps[hh.spacing_m - VEHICLE_LENGTH_M > 60.0].sum() / hh.speed_mps.sum()
         print(f"| {sid} | {r.cav_max_speed_mps:.2f} | {r.supported_flow_vph:.0f} | "
-              f"{r.mean_speed_mps:.2f} | " + " | ".join(cells) + " |")
+              f"{r.mean_speed_mps:.2f} | " + " | ".join(cells) + f" | {far:.1%} |")
 
 
 def main() -> None:
