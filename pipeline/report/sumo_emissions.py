@@ -124,6 +124,13 @@ def replay(traces: dict[str, np.ndarray], dt_s: float, length_m: float) -> pd.Da
                    "--step-length", f"{dt_s}", "--collision.action", "none", "--no-step-log",
                    "--no-warnings", "--begin", "0"])
     veh = libsumo.vehicle
+    # The loop below makes four libsumo calls per trace and step: ids, bound methods and the
+    # speeds as Python floats are made once (measured on a paper scenario: see the commit).
+    cv = [f"cv{k}" for k in keys]
+    ev = [f"ev{k}" for k in keys]
+    speeds = [traces[k].tolist() for k in keys]
+    lengths = [len(x) for x in speeds]
+    set_speed, fuel, elec = veh.setSpeed, veh.getFuelConsumption, veh.getElectricityConsumption
     out = {k: [0.0, 0.0, 0.0, 0] for k in keys}  # fuel g, electricity Wh, distance m, NaN steps
     try:
         for b, t0 in zip(batches, starts):
@@ -131,35 +138,35 @@ def replay(traces: dict[str, np.ndarray], dt_s: float, length_m: float) -> pd.Da
                 libsumo.simulationStep()
             libsumo.simulationStep()  # the batch departs at its first sample's speed
             for k in b:
-                veh.setSpeedMode(f"cv{k}", 0)
-                veh.setSpeedMode(f"ev{k}", 0)
-            n = max(len(traces[k]) for k in b)
+                veh.setSpeedMode(cv[k], 0)
+                veh.setSpeedMode(ev[k], 0)
+            n = max(lengths[k] for k in b)
             active = list(b)
             for i in range(1, n + 1):
-                for k in [k for k in active if i >= len(traces[k])]:
+                for k in [k for k in active if i >= lengths[k]]:
                     # Trace over: stop it (speed mode 0 stops at once) so it stays on the lane.
-                    out[k][2] = veh.getDistance(f"cv{k}")
-                    veh.setSpeed(f"cv{k}", 0.0)
-                    veh.setSpeed(f"ev{k}", 0.0)
-                active = [k for k in active if i < len(traces[k])]
+                    out[k][2] = veh.getDistance(cv[k])
+                    set_speed(cv[k], 0.0)
+                    set_speed(ev[k], 0.0)
+                active = [k for k in active if i < lengths[k]]
                 if not active:
                     break
                 for k in active:
-                    v = float(traces[k][i])
-                    veh.setSpeed(f"cv{k}", v)
-                    veh.setSpeed(f"ev{k}", v)
+                    v = speeds[k][i]
+                    set_speed(cv[k], v)
+                    set_speed(ev[k], v)
                 libsumo.simulationStep()
                 for k in active:
                     acc = out[k]
-                    acc[0] += veh.getFuelConsumption(f"cv{k}") * dt_s / 1000.0  # mg -> g
-                    wh_per_s = veh.getElectricityConsumption(f"ev{k}")
+                    acc[0] += fuel(cv[k]) * dt_s / 1000.0  # mg -> g
+                    wh_per_s = elec(ev[k])
                     if wh_per_s == wh_per_s:
                         acc[1] += wh_per_s * dt_s  # Wh/s -> Wh
                     else:  # beyond the model's machine limits (module docstring)
                         acc[3] += 1
             for k in b:
-                veh.remove(f"cv{k}")
-                veh.remove(f"ev{k}")
+                veh.remove(cv[k])
+                veh.remove(ev[k])
     finally:
         libsumo.close()
     return pd.DataFrame({"key": names, "cv_fuel_g": [out[k][0] for k in keys],
