@@ -146,7 +146,7 @@ def _next_speed(history: list[tuple[float, float]], lo: float, hi: float,
 def _first_speed(sc: Scenario, knee_mps: float, n, reference_waves: float = 0.0) -> float:
     """The first trial's CAV speed: the default, or the knee at high CAV shares or when the
     all-human reference has stop-and-go waves (module docstring)."""
-    waves = reference_waves > 0  # NaN (no wave measure for this road) counts as none
+    waves = reference_waves > 0  # (a NaN, which the scenario table never stores, is no wave)
     if (sc.penetration >= n.knee_first_penetration or waves) and math.isfinite(knee_mps):
         return float(min(max(knee_mps, n.speed_min_mps), n.speed_max_mps))
     return sc.cav_max_speed_mps
@@ -206,7 +206,7 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                                           rerun_stale=rerun_stale)
     t_ref = {(r.flow_vph, r.seed): r.mean_travel_time_s for r in ref_table.itertuples()}
     knee = {(r.flow_vph, r.seed): r.mean_speed_mps for r in ref_table.itertuples()}
-    waves = {(r.flow_vph, r.seed): float(getattr(r, "waves", 0.0)) for r in ref_table.itertuples()}
+    waves = {(r.flow_vph, r.seed): r.waves for r in ref_table.itertuples()}
     search_dir = catalog.normalisation_trials.path(out_dir)
     history: dict[str, list[tuple[float, float]]] = {sc.scenario_id: [] for sc in cav}
     trials: dict[str, list[Trial]] = {sc.scenario_id: [] for sc in cav}
@@ -262,8 +262,8 @@ def normalise_travel_times(wf: Workflow, out_dir: Path, workers: int | None = No
                         "measured window, here or in the all-human reference): not normalised")
             elif ok:
                 note = None  # converged: nothing to say (null, schema.NORMALISATION)
-            elif (not _bracketed(history[sid])
-                  and _insensitive(history[sid], knee[(sc.flow_vph, sc.seed)])):
+            elif _search_done(history[sid], n.tolerance, knee[(sc.flow_vph, sc.seed)]):
+                # not within tolerance, so the search ended on an unbracketed flat pair
                 why = ("CAVs held by slower vehicles ahead on the single lane" if best_c < 0 else
                        "the fleet is slower than all-human at every CAV speed tried; seen near "
                        "capacity, 2000 veh/h with 10-50 % MPC CAVs")
